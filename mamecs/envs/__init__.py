@@ -1,0 +1,19 @@
+"""The exploration environment: geometry, coverage raster, simulation core and adapters."""
+
+from mamecs.envs.coverage import CoverageRaster
+from mamecs.envs.geometry import (
+    lens_area,
+    repeated_coverage_reward,
+    union_area,
+    union_area_simpson,
+)
+from mamecs.envs.kdtree import KDTree2D
+
+__all__ = [
+    "CoverageRaster",
+    "KDTree2D",
+    "lens_area",
+    "repeated_coverage_reward",
+    "union_area",
+    "union_area_simpson",
+]
