@@ -87,6 +87,17 @@ class CoverageRaster:
         p, g = self.pad, self.resolution
         return self.cells[env].view(self._side, self._side)[p : p + g, p : p + g] > 0
 
+    def known_at(self, points: torch.Tensor) -> torch.Tensor:
+        """Whether each point [B, M, 2] lies in a covered cell or outside the map, [B, M]."""
+        g = self.resolution
+        col = ((points[..., 0] - self.box[0]) / self.cell_width).floor()
+        row = ((points[..., 1] - self.box[1]) / self.cell_height).floor()
+        in_map = (col >= 0) & (col < g) & (row >= 0) & (row < g)
+        col = col.clamp(0, g - 1).long() + self.pad
+        row = row.clamp(0, g - 1).long() + self.pad
+        value = self.cells.gather(1, row * self._side + col)
+        return ~in_map | (value > 0)
+
     # ------------------------------------------------------------------ updates
     def reset(self, mask: torch.Tensor | None = None) -> None:
         """Clears the environments where ``mask`` [B] is True (all when None)."""

@@ -1,0 +1,469 @@
+"""The exploration task as a batched TorchRL environment (paper §3.4-3.6 and §4.1, SPEC §1).
+
+One step, every tensor batched over environments [B] and agent slots [N]:
+
+    actions -> MPE physics (forces, contacts, damping, speed cap, walls)
+            -> collisions (agent-agent, agent-obstacle, agent-wall)
+            -> coverage (the raster: new area and already-explored area of each disc)
+            -> reward R = info_gain + C * r_coll + F(S_inter)
+            -> life cycle (departures, obstacle spawns, arrivals)
+            -> observations
+
+Agents live in ``n_agents_max`` fixed slots; ``("agents", "mask")`` says which are active. A
+slot freed by a departure can be taken by a later arrival; ``("agents", "id")`` tells the
+agents of one episode apart (the order in which they arrived) and ``("agents", "departed")``
+marks the step at which an agent's battery ran out, which is terminal for that agent.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from mamecs.envs.config import DISCRETE_DIRECTIONS, ExplorationConfig
+from mamecs.envs.coverage import CoverageRaster
+from mamecs.envs.geometry import lens_area, repeated_coverage_reward
+
+METRIC_KEYS = ("exploration_rate", "collisions", "obstacle_collisions", "new_area")
+
+
+class ExplorationEnv(EnvBase):
+    """Decentralised multi-robot exploration of the unit map, batched over ``num_envs``.
+
+    Args:
+        config: the task; ``ExplorationConfig()`` (16 agents at most) when None.
+        num_envs: environments simulated at once, the env's ``batch_size``.
+        device: where every tensor lives.
+        seed: seeds the env's own generator; None draws it from torch's global RNG.
+        **overrides: keys of ``ExplorationConfig`` to replace in ``config``.
+    """
+
+    def __init__(
+        self,
+        config: ExplorationConfig | None = None,
+        num_envs: int = 1,
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+        **overrides: Any,
+    ) -> None:
+        if not (isinstance(num_envs, int) and num_envs >= 1):
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        self.config = cfg = ExplorationConfig.from_overrides(config, **overrides)
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.num_envs = num_envs
+        self.n_agents = cfg.n_agents_max
+        self.n_obstacles = cfg.obstacle_capacity
+        self._generator = torch.Generator(device=self.device)
+        self._make_constants()
+        self._make_state()
+        self._make_specs()
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self.set_seed(seed)
+
+    # ------------------------------------------------------------------ set-up
+    def _make_constants(self) -> None:
+        cfg, dev = self.config, self.device
+        self._directions = torch.tensor(DISCRETE_DIRECTIONS, device=dev)
+        self._arrival_points = torch.tensor(cfg.arrival_points(), device=dev)  # [4, 2]
+        offsets = torch.linspace(-cfg.patch_extent, cfg.patch_extent, cfg.patch_size, device=dev)
+        gy, gx = torch.meshgrid(offsets, offsets, indexing="ij")
+        self._patch_offsets = torch.stack([gx.flatten(), gy.flatten()], -1)  # [P*P, 2]
+        self._slots = torch.arange(self.n_agents, device=dev)
+        self._not_self = ~torch.eye(self.n_agents, dtype=torch.bool, device=dev)
+
+    def _make_state(self) -> None:
+        cfg, dev = self.config, self.device
+        b, n, o, k = self.num_envs, self.n_agents, self.n_obstacles, cfg.trajectory_length
+        self.raster = CoverageRaster(
+            b,
+            cfg.raster_resolution,
+            box=(0.0, 0.0, cfg.map_size, cfg.map_size),
+            max_radius=max(cfg.exploration_radius, cfg.obstacle_radius),
+            device=dev,
+        )
+        self.pos = torch.zeros(b, n, 2, device=dev)
+        self.vel = torch.zeros(b, n, 2, device=dev)
+        self.active = torch.zeros(b, n, dtype=torch.bool, device=dev)
+        self.age = torch.zeros(b, n, dtype=torch.int64, device=dev)
+        self.agent_id = torch.full((b, n), -1, dtype=torch.int64, device=dev)
+        self.trail = torch.zeros(b, n, k, 2, device=dev)  # last k positions, oldest first
+        self.next_id = torch.zeros(b, dtype=torch.int64, device=dev)
+        self.obstacles = torch.zeros(b, o, 2, device=dev)
+        self.obstacle_active = torch.zeros(b, o, dtype=torch.bool, device=dev)
+        self.step_count = torch.zeros(b, dtype=torch.int64, device=dev)
+        self.collisions = torch.zeros(b, dtype=torch.float32, device=dev)
+        self.obstacle_collisions = torch.zeros(b, dtype=torch.float32, device=dev)
+        # Every disc of the episode, for rendering and for checks against the exact area.
+        self.path = torch.zeros(b, cfg.max_steps + 1, n, 2, device=dev)
+        self.path_active = torch.zeros(b, cfg.max_steps + 1, n, dtype=torch.bool, device=dev)
+
+    def _make_specs(self) -> None:
+        cfg, dev = self.config, self.device
+        b, n = self.num_envs, self.n_agents
+        if cfg.action_type == "discrete":
+            action = Categorical(cfg.n_actions, shape=(b, n), dtype=torch.int64, device=dev)
+        else:
+            action = Bounded(-1.0, 1.0, shape=(b, n, 2), device=dev)
+        self.full_action_spec = Composite(
+            agents=Composite(action=action, shape=(b, n)), shape=(b,), device=dev
+        )
+        self.full_observation_spec = Composite(
+            agents=Composite(
+                observation=Unbounded((b, n, cfg.observation_dim), device=dev),
+                mask=Categorical(2, shape=(b, n), dtype=torch.bool, device=dev),
+                id=Unbounded((b, n), dtype=torch.int64, device=dev),
+                departed=Categorical(2, shape=(b, n, 1), dtype=torch.bool, device=dev),
+                shape=(b, n),
+            ),
+            **{key: Unbounded((b,), device=dev) for key in METRIC_KEYS},
+            shape=(b,),
+            device=dev,
+        )
+        self.full_reward_spec = Composite(
+            agents=Composite(reward=Unbounded((b, n, 1), device=dev), shape=(b, n)),
+            shape=(b,),
+            device=dev,
+        )
+        # Agent-level done keys mirror the episode's (as in VMAS): an agent's own end is
+        # ("agents", "departed"), which must not trigger a reset of the environment.
+        flags = ("done", "terminated", "truncated")
+        done = {key: Categorical(2, shape=(b, 1), dtype=torch.bool, device=dev) for key in flags}
+        agents_done = {
+            key: Categorical(2, shape=(b, n, 1), dtype=torch.bool, device=dev) for key in flags
+        }
+        self.full_done_spec = Composite(
+            agents=Composite(**agents_done, shape=(b, n)), **done, shape=(b,), device=dev
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self._generator.manual_seed(int(seed))
+
+    def set_progress(self, progress: float) -> None:
+        """Moves the obstacle curriculum (SPEC: (m, n) by training progress in [0, 1])."""
+        if not (0.0 <= float(progress) <= 1.0):
+            raise ValueError(f"progress must be in [0, 1], got {progress!r}")
+        self.config = ExplorationConfig.from_overrides(self.config, progress=float(progress))
+
+    # ------------------------------------------------------------------ reset
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is None:
+            mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        mask = mask.reshape(self.num_envs).to(torch.bool)
+        cfg = self.config
+        m2, m3 = mask[:, None], mask[:, None, None]
+        self.raster.reset(mask)
+        self.step_count.masked_fill_(mask, 0)
+        self.collisions.masked_fill_(mask, 0.0)
+        self.obstacle_collisions.masked_fill_(mask, 0.0)
+        self.next_id.masked_fill_(mask, 0)
+        self.pos.masked_fill_(m3, 0.0)
+        self.vel.masked_fill_(m3, 0.0)
+        self.age.masked_fill_(m2, 0)
+        self.active.masked_fill_(m2, False)
+        self.agent_id.masked_fill_(m2, -1)
+        self.obstacle_active.masked_fill_(m2, False)
+        self.path_active.masked_fill_(m3, False)
+        # The initial agents enter at the arrival points, one each.
+        first = torch.rand(self.num_envs, 4, generator=self._generator, device=self.device)
+        order = first.argsort(-1)  # a random subset when fewer than 4 start
+        initial = mask[:, None] & (self._slots < cfg.n_agents_initial)
+        self._enter(initial, order)
+        self._spawn_obstacles(mask, cfg.n_obstacles_initial)
+        self._record_path()
+        no_departures = torch.zeros(self.num_envs, self.n_agents, 1, dtype=torch.bool, device=self.device)
+        zeros = torch.zeros(self.num_envs, device=self.device)
+        return self._output(no_departures, zeros, reward=None)
+
+    # ------------------------------------------------------------------ step
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        cfg = self.config
+        action = tensordict.get(("agents", "action"), None)
+        if cfg.validate_actions:
+            self._check_action(action)
+        active, previous = self.active, self.pos
+        force = self._action_force(action) * active[..., None]
+        force = force + self._contact_force()
+        wall_hit = self._integrate(force)
+        agent_hits, obstacle_hits = self._collisions()
+        hits = agent_hits + obstacle_hits + wall_hit  # per agent, [B, N]
+
+        new_area, seen_area = self.raster.stamp(self.pos, active, cfg.exploration_radius)
+        s_inter = seen_area if cfg.overlap_with == "explored" else self._agent_overlap()
+        reward = (
+            cfg.info_gain_scale * new_area / cfg.disc_area
+            + cfg.collision_reward * hits
+            + repeated_coverage_reward(
+                s_inter, cfg.exploration_radius, cfg.coverage_r1, cfg.coverage_r2, cfg.coverage_r3
+            )
+        ) * active
+
+        # Episode counters: an agent-agent collision is one event for the pair.
+        self.collisions += agent_hits.sum(1) / 2 + obstacle_hits.sum(1) + wall_hit.sum(1)
+        self.obstacle_collisions += obstacle_hits.sum(1)
+        team_gain = new_area.sum(1)
+
+        self.trail = torch.cat([self.trail[:, :, 1:], previous[:, :, None]], 2)
+        self.age += active.long()
+        self.step_count += 1
+        departed = active & (self.age >= cfg.lifetime)
+        self.active = active & ~departed
+        ongoing = self.step_count < cfg.max_steps
+        m, n = cfg.obstacle_stage()
+        self._spawn_obstacles(ongoing & (self.step_count % m == 0), n)
+        self._arrive(ongoing & (self.step_count % cfg.arrival_every == 0))
+        self._record_path()
+        return self._output(departed[..., None], team_gain, reward)
+
+    # ------------------------------------------------------------------ physics
+    def _check_action(self, action: torch.Tensor) -> None:
+        cfg = self.config
+        shape = (self.num_envs, self.n_agents) + (() if cfg.action_type == "discrete" else (2,))
+        if action is None:
+            raise KeyError('missing ("agents", "action") in the tensordict passed to step')
+        if tuple(action.shape) != shape:
+            raise ValueError(f'("agents", "action") must have shape {shape}, got {tuple(action.shape)}')
+        if cfg.action_type == "discrete":
+            if action.dtype.is_floating_point or action.dtype == torch.bool:
+                raise TypeError(f'discrete ("agents", "action") must be integer, got {action.dtype}')
+            bad = (action < 0) | (action >= cfg.n_actions)
+            if bad.any():
+                raise ValueError(
+                    f'("agents", "action") must be in [0, {cfg.n_actions}), got {action[bad][:4].tolist()}'
+                )
+        else:
+            if not action.dtype.is_floating_point:
+                raise TypeError(f'continuous ("agents", "action") must be float, got {action.dtype}')
+            bad = ~torch.isfinite(action) | (action.abs() > 1.0)
+            if bad.any():
+                raise ValueError(
+                    f'continuous ("agents", "action") must be finite and in [-1, 1], '
+                    f"got {action[bad][:4].tolist()}"
+                )
+
+    def _action_force(self, action: torch.Tensor) -> torch.Tensor:
+        """The force each agent's action applies, [B, N, 2]."""
+        cfg = self.config
+        if cfg.action_type == "discrete":
+            return self._directions[action.long().clamp(0, cfg.n_actions - 1)] * cfg.force_scale
+        return action.to(self.pos.dtype) * cfg.force_scale
+
+    def _contact_force(self) -> torch.Tensor:
+        """MPE's soft contact forces between overlapping bodies, [B, N, 2]; obstacles are fixed."""
+        cfg = self.config
+        if cfg.contact_force == 0.0:
+            return torch.zeros_like(self.pos)
+
+        def push(delta: torch.Tensor, dist_min: float, valid: torch.Tensor) -> torch.Tensor:
+            dist = delta.norm(dim=-1).clamp(min=1e-9)
+            depth = cfg.contact_margin * torch.nn.functional.softplus(-(dist - dist_min) / cfg.contact_margin)
+            return (cfg.contact_force * depth / dist * valid)[..., None] * delta
+
+        pair = self.active[:, :, None] & self.active[:, None, :] & self._not_self
+        delta = self.pos[:, :, None] - self.pos[:, None, :]  # from j to i, [B, N, N, 2]
+        force = push(delta, 2 * cfg.body_radius, pair).sum(2)
+        near = self.active[:, :, None] & self.obstacle_active[:, None, :]
+        delta = self.pos[:, :, None] - self.obstacles[:, None, :]  # [B, N, O, 2]
+        force = force + push(delta, cfg.body_radius + cfg.obstacle_radius, near).sum(2)
+        return force * self.active[..., None]
+
+    def _integrate(self, force: torch.Tensor) -> torch.Tensor:
+        """Damping, acceleration, speed cap and walls; returns which agents touched a wall."""
+        cfg = self.config
+        vel = self.vel * (1.0 - cfg.damping) + force / cfg.mass * cfg.dt
+        speed = vel.norm(dim=-1, keepdim=True)
+        vel = vel * (cfg.max_speed / speed.clamp(min=cfg.max_speed))
+        moved = self.pos + vel * cfg.dt
+        low, high = cfg.body_radius, cfg.map_size - cfg.body_radius
+        outside = (moved <= low) | (moved >= high)  # touching the wall counts, SPEC §1
+        self.pos = torch.where(self.active[..., None], moved.clamp(low, high), self.pos)
+        self.vel = torch.where(outside, 0.0, vel) * self.active[..., None]
+        return (outside.any(-1) & self.active).float()
+
+    def _collisions(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per agent, the agents and the obstacles whose bodies overlap its own, [B, N] each."""
+        cfg = self.config
+        pair = self.active[:, :, None] & self.active[:, None, :] & self._not_self
+        dist = torch.cdist(self.pos, self.pos)
+        agent_hits = ((dist < 2 * cfg.body_radius) & pair).sum(-1).float()
+        near = self.active[:, :, None] & self.obstacle_active[:, None, :]
+        dist = torch.cdist(self.pos, self.obstacles)
+        obstacle_hits = ((dist < cfg.body_radius + cfg.obstacle_radius) & near).sum(-1).float()
+        return agent_hits, obstacle_hits
+
+    def _agent_overlap(self) -> torch.Tensor:
+        """S_inter read as the overlap with the other agents' current discs, [B, N]."""
+        r = self.config.exploration_radius
+        pair = self.active[:, :, None] & self.active[:, None, :] & self._not_self
+        overlap = lens_area(torch.cdist(self.pos, self.pos), r, r) * pair
+        return overlap.sum(-1).clamp(max=math.pi * r * r)
+
+    # ------------------------------------------------------------------ life cycle
+    def _enter(self, slots: torch.Tensor, point_order: torch.Tensor) -> None:
+        """Agents enter ``slots`` [B, N]; the k-th entering slot takes point ``point_order[:, k]``."""
+        rank = (slots.cumsum(1) - 1).clamp(0, point_order.shape[1] - 1)
+        point = point_order.gather(1, rank)  # [B, N]
+        start = self._arrival_points[point]
+        self.pos = torch.where(slots[..., None], start, self.pos)
+        self.vel = torch.where(slots[..., None], 0.0, self.vel)
+        self.trail = torch.where(slots[..., None, None], start[:, :, None], self.trail)
+        self.age = torch.where(slots, 0, self.age)
+        ids = self.next_id[:, None] + slots.cumsum(1) - 1
+        self.agent_id = torch.where(slots, ids, self.agent_id)
+        self.next_id += slots.sum(1)
+        self.active = self.active | slots
+        # An agent sees the disc it enters, but nobody acted for it: no one is credited.
+        self.raster.stamp(self.pos, slots, self.config.exploration_radius)
+
+    def _arrive(self, wave: torch.Tensor) -> None:
+        """Up to ``arrivals_per_wave`` agents per env in ``wave`` [B], at free arrival points."""
+        cfg = self.config
+        body = self.pos[:, :, None] - self._arrival_points[None, None]  # [B, N, 4, 2]
+        occupied = ((body.norm(dim=-1) < 2 * cfg.body_radius) & self.active[..., None]).any(1)
+        keys = torch.rand(self.num_envs, 4, generator=self._generator, device=self.device)
+        order = (keys + occupied.float() * 2.0).argsort(-1)  # free points first, shuffled
+        free_points = (~occupied).sum(1)
+        free_slots = ~self.active
+        room = torch.minimum(free_points, torch.full_like(free_points, cfg.arrivals_per_wave))
+        room = room * wave
+        slots = free_slots & (free_slots.cumsum(1) <= room[:, None])
+        self._enter(slots, order)
+
+    def _spawn_obstacles(self, where: torch.Tensor, count: int) -> None:
+        """Adds ``count`` obstacles to the envs in ``where`` [B], never on an agent.
+
+        Each obstacle takes the first of ``obstacle_spawn_tries`` uniform candidates that
+        overlaps no active agent and no arrival point; if none does, it is skipped.
+        """
+        cfg = self.config
+        if count == 0:
+            return
+        b, tries, rad = self.num_envs, cfg.obstacle_spawn_tries, cfg.obstacle_radius
+        cand = torch.rand(b, count, tries, 2, generator=self._generator, device=self.device)
+        cand = rad + cand * (cfg.map_size - 2 * rad)
+        gap = cfg.body_radius + rad
+        to_agents = (cand[:, :, :, None] - self.pos[:, None, None]).norm(dim=-1)  # [B, c, t, N]
+        clear = ((to_agents >= gap) | ~self.active[:, None, None]).all(-1)
+        to_points = (cand[:, :, :, None] - self._arrival_points).norm(dim=-1)
+        clear &= (to_points >= gap).all(-1)
+        found = clear.any(-1) & where[:, None]  # [B, c]
+        pick = clear.float().argmax(-1)  # first clear candidate
+        chosen = cand.gather(2, pick[..., None, None].expand(b, count, 1, 2)).squeeze(2)
+        n_now = self.obstacle_active.sum(1, keepdim=True)
+        slot = n_now + found.cumsum(1) - 1  # [B, c]
+        found &= slot < self.n_obstacles
+        into = (slot[..., None] == torch.arange(self.n_obstacles, device=self.device)) & found[..., None]
+        placed = into.any(1)  # [B, O]
+        position = (into[..., None].float() * chosen[:, :, None]).sum(1)
+        self.obstacles = torch.where(placed[..., None], position, self.obstacles)
+        self.obstacle_active = self.obstacle_active | placed
+        # An obstacle's footprint counts as known map (el_rate = explored ∪ obstacles).
+        self.raster.stamp(self.obstacles, placed, rad)
+
+    def _record_path(self) -> None:
+        t = self.step_count.clamp(max=self.config.max_steps)
+        index = t[:, None, None].expand(-1, 1, self.n_agents)
+        self.path.scatter_(1, index[..., None].expand(-1, 1, self.n_agents, 2), self.pos[:, None])
+        self.path_active.scatter_(1, index, self.active[:, None])
+
+    # ------------------------------------------------------------------ observation
+    def _observe(self) -> torch.Tensor:
+        """Each active agent's observation [B, N, D]; zeros for empty slots."""
+        cfg = self.config
+        b, n = self.num_envs, self.n_agents
+        scale = cfg.map_size
+        own = [
+            self.pos / scale,
+            self.vel / cfg.max_speed,
+            ((cfg.lifetime - self.age) / cfg.lifetime).float()[..., None],
+            ((cfg.max_steps - self.step_count) / cfg.max_steps).float()[:, None, None].expand(b, n, 1),
+        ]
+        trail = ((self.trail - self.pos[:, :, None]) / scale).flatten(2)
+        pair = self.active[:, None, :] & self._not_self
+        agents = self._nearest(
+            self.pos[:, None] - self.pos[:, :, None],  # j relative to i, [B, N, N, 2]
+            pair,
+            cfg.observed_agents,
+            extra=self.vel[:, None] - self.vel[:, :, None],
+        )
+        obstacles = self._nearest(
+            self.obstacles[:, None] - self.pos[:, :, None],
+            self.obstacle_active[:, None, :].expand(b, n, -1),
+            cfg.observed_obstacles,
+        )
+        patch_points = self.pos[:, :, None] + self._patch_offsets  # [B, N, P*P, 2]
+        patch = self.raster.known_at(patch_points.reshape(b, -1, 2)).view(b, n, -1).float()
+        obs = torch.cat([*own, trail, agents, obstacles, patch], -1)
+        return obs * self.active[..., None]
+
+    def _nearest(
+        self, rel: torch.Tensor, valid: torch.Tensor, k: int, extra: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The k nearest entities within visual range, padded: [B, N, k * (2 [+2] + 1)]."""
+        cfg = self.config
+        b, n = rel.shape[:2]
+        width = 3 + (0 if extra is None else 2)
+        if k == 0:
+            return rel.new_zeros(b, n, 0)
+        dist = rel.norm(dim=-1)
+        valid = valid & (dist <= cfg.visual_range)
+        keyed = torch.where(valid, dist, math.inf)
+        take = min(k, keyed.shape[-1])
+        order = keyed.topk(take, dim=-1, largest=False).indices  # [B, N, take]
+        seen = valid.gather(-1, order)
+        parts = [rel.gather(2, order[..., None].expand(-1, -1, -1, 2)) / cfg.visual_range]
+        if extra is not None:
+            parts.append(extra.gather(2, order[..., None].expand(-1, -1, -1, 2)) / cfg.max_speed)
+        parts.append(seen[..., None].float())
+        block = torch.cat(parts, -1) * seen[..., None]
+        if take < k:
+            block = torch.cat([block, block.new_zeros(b, n, k - take, width)], 2)
+        return block.flatten(2)
+
+    def _output(
+        self, departed: torch.Tensor, team_gain: torch.Tensor, reward: torch.Tensor | None
+    ) -> TensorDict:
+        b, n = self.num_envs, self.n_agents
+        truncated = (self.step_count >= self.config.max_steps)[:, None]
+        terminated = torch.zeros_like(truncated)
+        agents = {
+            "observation": self._observe(),
+            "mask": self.active.clone(),
+            "id": self.agent_id.clone(),
+            "departed": departed,
+            "done": truncated[:, None].expand(b, n, 1).clone(),
+            "terminated": terminated[:, None].expand(b, n, 1).clone(),
+            "truncated": truncated[:, None].expand(b, n, 1).clone(),
+        }
+        if reward is not None:
+            agents["reward"] = reward[..., None]
+        out = TensorDict(
+            {
+                "agents": TensorDict(agents, batch_size=(b, n), device=self.device),
+                "done": truncated.clone(),
+                "terminated": terminated,
+                "truncated": truncated,
+                "exploration_rate": self.raster.exploration_rate,
+                "collisions": self.collisions.clone(),
+                "obstacle_collisions": self.obstacle_collisions.clone(),
+                "new_area": team_gain,
+            },
+            batch_size=(b,),
+            device=self.device,
+        )
+        return out
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, env_index: int = 0):
+        """An RGB image [H, W, 3] uint8 of one environment; see ``mamecs.envs.rendering``."""
+        from mamecs.envs.rendering import render_state
+
+        return render_state(self, env_index)
