@@ -1,6 +1,8 @@
 """The exploration environment: geometry, coverage raster, simulation core and adapters."""
 
+from mamecs.envs.config import ExplorationConfig
 from mamecs.envs.coverage import CoverageRaster
+from mamecs.envs.exploration import ExplorationEnv
 from mamecs.envs.geometry import (
     lens_area,
     repeated_coverage_reward,
@@ -11,6 +13,8 @@ from mamecs.envs.kdtree import KDTree2D
 
 __all__ = [
     "CoverageRaster",
+    "ExplorationConfig",
+    "ExplorationEnv",
     "KDTree2D",
     "lens_area",
     "repeated_coverage_reward",

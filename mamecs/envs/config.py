@@ -150,7 +150,11 @@ class ExplorationConfig:
 
         def positive(key: str) -> None:
             value = getattr(self, key)
-            need(isinstance(value, int | float) and math.isfinite(value) and value > 0, key, "must be > 0")
+            need(
+                isinstance(value, int | float) and math.isfinite(value) and value > 0,
+                key,
+                "must be > 0",
+            )
 
         for key in (
             "map_size", "exploration_radius", "body_radius", "obstacle_radius", "dt", "mass",
@@ -161,9 +165,22 @@ class ExplorationConfig:
             "n_agents_initial", "n_agents_max", "arrival_every", "lifetime", "max_steps",
             "trajectory_length", "patch_size", "raster_resolution", "obstacle_spawn_tries",
         ):  # fmt: skip
-            need(isinstance(getattr(self, key), int) and getattr(self, key) >= 1, key, "must be an int >= 1")
-        for key in ("arrivals_per_wave", "n_obstacles_initial", "observed_agents", "observed_obstacles"):
-            need(isinstance(getattr(self, key), int) and getattr(self, key) >= 0, key, "must be an int >= 0")
+            need(
+                isinstance(getattr(self, key), int) and getattr(self, key) >= 1,
+                key,
+                "must be an int >= 1",
+            )
+        for key in (
+            "arrivals_per_wave",
+            "n_obstacles_initial",
+            "observed_agents",
+            "observed_obstacles",
+        ):
+            need(
+                isinstance(getattr(self, key), int) and getattr(self, key) >= 0,
+                key,
+                "must be an int >= 0",
+            )
         need(0.0 <= self.damping < 1.0, "damping", "must be in [0, 1)")
         need(self.contact_force >= 0.0, "contact_force", "must be >= 0")
         need(self.info_gain_scale >= 0.0, "info_gain_scale", "must be >= 0")
@@ -180,7 +197,9 @@ class ExplorationConfig:
         need(self.patch_size % 2 == 1, "patch_size", "must be odd, so the agent is its center")
         need(
             len(self.obstacle_schedule) > 0
-            and all(len(p) == 2 and int(p[0]) >= 1 and int(p[1]) >= 0 for p in self.obstacle_schedule),
+            and all(
+                len(p) == 2 and int(p[0]) >= 1 and int(p[1]) >= 0 for p in self.obstacle_schedule
+            ),
             "obstacle_schedule",
             "must be a non-empty sequence of (m >= 1, n >= 0) pairs",
         )

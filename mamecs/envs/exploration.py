@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -97,6 +98,9 @@ class ExplorationEnv(EnvBase):
         self.obstacles = torch.zeros(b, o, 2, device=dev)
         self.obstacle_active = torch.zeros(b, o, dtype=torch.bool, device=dev)
         self.step_count = torch.zeros(b, dtype=torch.int64, device=dev)
+        # A host copy of step_count: it tells whether any env has arrivals or new obstacles
+        # this step without a device sync (it only needs one at reset).
+        self._host_steps = np.zeros(b, dtype=np.int64)
         self.collisions = torch.zeros(b, dtype=torch.float32, device=dev)
         self.obstacle_collisions = torch.zeros(b, dtype=torch.float32, device=dev)
         # Every disc of the episode, for rendering and for checks against the exact area.
@@ -119,6 +123,7 @@ class ExplorationEnv(EnvBase):
                 mask=Categorical(2, shape=(b, n), dtype=torch.bool, device=dev),
                 id=Unbounded((b, n), dtype=torch.int64, device=dev),
                 departed=Categorical(2, shape=(b, n, 1), dtype=torch.bool, device=dev),
+                info_gain=Unbounded((b, n, 1), device=dev),
                 shape=(b, n),
             ),
             **{key: Unbounded((b,), device=dev) for key in METRIC_KEYS},
@@ -158,6 +163,7 @@ class ExplorationEnv(EnvBase):
         if mask is None:
             mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         mask = mask.reshape(self.num_envs).to(torch.bool)
+        self._host_steps[mask.cpu().numpy()] = 0
         cfg = self.config
         m2, m3 = mask[:, None], mask[:, None, None]
         self.raster.reset(mask)
@@ -179,9 +185,12 @@ class ExplorationEnv(EnvBase):
         self._enter(initial, order)
         self._spawn_obstacles(mask, cfg.n_obstacles_initial)
         self._record_path()
-        no_departures = torch.zeros(self.num_envs, self.n_agents, 1, dtype=torch.bool, device=self.device)
+        no_departures = torch.zeros(
+            self.num_envs, self.n_agents, 1, dtype=torch.bool, device=self.device
+        )
         zeros = torch.zeros(self.num_envs, device=self.device)
-        return self._output(no_departures, zeros, reward=None)
+        no_gain = torch.zeros(self.num_envs, self.n_agents, device=self.device)
+        return self._output(no_departures, zeros, no_gain, reward=None)
 
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -198,8 +207,9 @@ class ExplorationEnv(EnvBase):
 
         new_area, seen_area = self.raster.stamp(self.pos, active, cfg.exploration_radius)
         s_inter = seen_area if cfg.overlap_with == "explored" else self._agent_overlap()
+        info_gain = new_area / cfg.disc_area  # entropy drop, in units of one disc area
         reward = (
-            cfg.info_gain_scale * new_area / cfg.disc_area
+            cfg.info_gain_scale * info_gain
             + cfg.collision_reward * hits
             + repeated_coverage_reward(
                 s_inter, cfg.exploration_radius, cfg.coverage_r1, cfg.coverage_r2, cfg.coverage_r3
@@ -214,14 +224,17 @@ class ExplorationEnv(EnvBase):
         self.trail = torch.cat([self.trail[:, :, 1:], previous[:, :, None]], 2)
         self.age += active.long()
         self.step_count += 1
+        self._host_steps += 1
         departed = active & (self.age >= cfg.lifetime)
         self.active = active & ~departed
         ongoing = self.step_count < cfg.max_steps
         m, n = cfg.obstacle_stage()
-        self._spawn_obstacles(ongoing & (self.step_count % m == 0), n)
-        self._arrive(ongoing & (self.step_count % cfg.arrival_every == 0))
-        self._record_path()
-        return self._output(departed[..., None], team_gain, reward)
+        if self._any_env_at(m):
+            self._spawn_obstacles(ongoing & (self.step_count % m == 0), n)
+        if self._any_env_at(cfg.arrival_every):
+            self._arrive(ongoing & (self.step_count % cfg.arrival_every == 0), departed)
+        self._record_path(departed)
+        return self._output(departed[..., None], team_gain, info_gain, reward)
 
     # ------------------------------------------------------------------ physics
     def _check_action(self, action: torch.Tensor) -> None:
@@ -230,18 +243,25 @@ class ExplorationEnv(EnvBase):
         if action is None:
             raise KeyError('missing ("agents", "action") in the tensordict passed to step')
         if tuple(action.shape) != shape:
-            raise ValueError(f'("agents", "action") must have shape {shape}, got {tuple(action.shape)}')
+            raise ValueError(
+                f'("agents", "action") must have shape {shape}, got {tuple(action.shape)}'
+            )
         if cfg.action_type == "discrete":
             if action.dtype.is_floating_point or action.dtype == torch.bool:
-                raise TypeError(f'discrete ("agents", "action") must be integer, got {action.dtype}')
+                raise TypeError(
+                    f'discrete ("agents", "action") must be integer, got {action.dtype}'
+                )
             bad = (action < 0) | (action >= cfg.n_actions)
             if bad.any():
                 raise ValueError(
-                    f'("agents", "action") must be in [0, {cfg.n_actions}), got {action[bad][:4].tolist()}'
+                    f'("agents", "action") must be in [0, {cfg.n_actions}), '
+                    f"got {action[bad][:4].tolist()}"
                 )
         else:
             if not action.dtype.is_floating_point:
-                raise TypeError(f'continuous ("agents", "action") must be float, got {action.dtype}')
+                raise TypeError(
+                    f'continuous ("agents", "action") must be float, got {action.dtype}'
+                )
             bad = ~torch.isfinite(action) | (action.abs() > 1.0)
             if bad.any():
                 raise ValueError(
@@ -264,7 +284,9 @@ class ExplorationEnv(EnvBase):
 
         def push(delta: torch.Tensor, dist_min: float, valid: torch.Tensor) -> torch.Tensor:
             dist = delta.norm(dim=-1).clamp(min=1e-9)
-            depth = cfg.contact_margin * torch.nn.functional.softplus(-(dist - dist_min) / cfg.contact_margin)
+            depth = cfg.contact_margin * torch.nn.functional.softplus(
+                -(dist - dist_min) / cfg.contact_margin
+            )
             return (cfg.contact_force * depth / dist * valid)[..., None] * delta
 
         pair = self.active[:, :, None] & self.active[:, None, :] & self._not_self
@@ -307,8 +329,13 @@ class ExplorationEnv(EnvBase):
         return overlap.sum(-1).clamp(max=math.pi * r * r)
 
     # ------------------------------------------------------------------ life cycle
+    def _any_env_at(self, period: int) -> bool:
+        """Whether some ongoing env is at a multiple of ``period`` steps (host-side, no sync)."""
+        steps = self._host_steps
+        return bool(((steps % period == 0) & (steps < self.config.max_steps)).any())
+
     def _enter(self, slots: torch.Tensor, point_order: torch.Tensor) -> None:
-        """Agents enter ``slots`` [B, N]; the k-th entering slot takes point ``point_order[:, k]``."""
+        """Agents enter ``slots`` [B, N]; the k-th entering slot takes ``point_order[:, k]``."""
         rank = (slots.cumsum(1) - 1).clamp(0, point_order.shape[1] - 1)
         point = point_order.gather(1, rank)  # [B, N]
         start = self._arrival_points[point]
@@ -321,17 +348,26 @@ class ExplorationEnv(EnvBase):
         self.next_id += slots.sum(1)
         self.active = self.active | slots
         # An agent sees the disc it enters, but nobody acted for it: no one is credited.
-        self.raster.stamp(self.pos, slots, self.config.exploration_radius)
+        # Only the few entering discs are stamped, gathered to the front of each env's row.
+        k = min(point_order.shape[1], self.n_agents)
+        order = torch.sort(slots.to(torch.uint8), dim=1, descending=True, stable=True)
+        first = order.indices[:, :k]
+        entering = self.pos.gather(1, first[..., None].expand(-1, -1, 2))
+        self.raster.stamp(entering, slots.gather(1, first), self.config.exploration_radius)
 
-    def _arrive(self, wave: torch.Tensor) -> None:
-        """Up to ``arrivals_per_wave`` agents per env in ``wave`` [B], at free arrival points."""
+    def _arrive(self, wave: torch.Tensor, departed: torch.Tensor) -> None:
+        """Up to ``arrivals_per_wave`` agents per env in ``wave`` [B], at free arrival points.
+
+        A slot freed by a departure this step [B, N] is taken from the next step on, so that
+        every slot holds one agent per step and the departed agent's last disc is recorded.
+        """
         cfg = self.config
         body = self.pos[:, :, None] - self._arrival_points[None, None]  # [B, N, 4, 2]
         occupied = ((body.norm(dim=-1) < 2 * cfg.body_radius) & self.active[..., None]).any(1)
         keys = torch.rand(self.num_envs, 4, generator=self._generator, device=self.device)
         order = (keys + occupied.float() * 2.0).argsort(-1)  # free points first, shuffled
         free_points = (~occupied).sum(1)
-        free_slots = ~self.active
+        free_slots = ~self.active & ~departed
         room = torch.minimum(free_points, torch.full_like(free_points, cfg.arrivals_per_wave))
         room = room * wave
         slots = free_slots & (free_slots.cumsum(1) <= room[:, None])
@@ -360,19 +396,23 @@ class ExplorationEnv(EnvBase):
         n_now = self.obstacle_active.sum(1, keepdim=True)
         slot = n_now + found.cumsum(1) - 1  # [B, c]
         found &= slot < self.n_obstacles
-        into = (slot[..., None] == torch.arange(self.n_obstacles, device=self.device)) & found[..., None]
+        into = (slot[..., None] == torch.arange(self.n_obstacles, device=self.device)) & found[
+            ..., None
+        ]
         placed = into.any(1)  # [B, O]
         position = (into[..., None].float() * chosen[:, :, None]).sum(1)
         self.obstacles = torch.where(placed[..., None], position, self.obstacles)
         self.obstacle_active = self.obstacle_active | placed
         # An obstacle's footprint counts as known map (el_rate = explored ∪ obstacles).
-        self.raster.stamp(self.obstacles, placed, rad)
+        self.raster.stamp(chosen, found, rad)
 
-    def _record_path(self) -> None:
+    def _record_path(self, departed: torch.Tensor | None = None) -> None:
+        """Logs this step's discs: the active agents', and those that just left [B, N]."""
         t = self.step_count.clamp(max=self.config.max_steps)
         index = t[:, None, None].expand(-1, 1, self.n_agents)
+        present = self.active if departed is None else self.active | departed
         self.path.scatter_(1, index[..., None].expand(-1, 1, self.n_agents, 2), self.pos[:, None])
-        self.path_active.scatter_(1, index, self.active[:, None])
+        self.path_active.scatter_(1, index, present[:, None])
 
     # ------------------------------------------------------------------ observation
     def _observe(self) -> torch.Tensor:
@@ -384,7 +424,9 @@ class ExplorationEnv(EnvBase):
             self.pos / scale,
             self.vel / cfg.max_speed,
             ((cfg.lifetime - self.age) / cfg.lifetime).float()[..., None],
-            ((cfg.max_steps - self.step_count) / cfg.max_steps).float()[:, None, None].expand(b, n, 1),
+            ((cfg.max_steps - self.step_count) / cfg.max_steps)
+            .float()[:, None, None]
+            .expand(b, n, 1),
         ]
         trail = ((self.trail - self.pos[:, :, None]) / scale).flatten(2)
         pair = self.active[:, None, :] & self._not_self
@@ -429,7 +471,11 @@ class ExplorationEnv(EnvBase):
         return block.flatten(2)
 
     def _output(
-        self, departed: torch.Tensor, team_gain: torch.Tensor, reward: torch.Tensor | None
+        self,
+        departed: torch.Tensor,
+        team_gain: torch.Tensor,
+        info_gain: torch.Tensor,
+        reward: torch.Tensor | None,
     ) -> TensorDict:
         b, n = self.num_envs, self.n_agents
         truncated = (self.step_count >= self.config.max_steps)[:, None]
@@ -439,6 +485,7 @@ class ExplorationEnv(EnvBase):
             "mask": self.active.clone(),
             "id": self.agent_id.clone(),
             "departed": departed,
+            "info_gain": info_gain[..., None],
             "done": truncated[:, None].expand(b, n, 1).clone(),
             "terminated": terminated[:, None].expand(b, n, 1).clone(),
             "truncated": truncated[:, None].expand(b, n, 1).clone(),
