@@ -1,11 +1,14 @@
-# Two commands set everything up: `make test` (and, with the learner, `make train`).
-# The venv is (re)built when missing or when pyproject.toml changes.
+# Two commands set everything up: `make train` (the default 4-agent MAMECS run) and
+# `make test`. The venv is (re)built when missing or when pyproject.toml changes.
+# Extra Hydra overrides go in ARGS, e.g. `make train ARGS="env=explore16 seed=1"`.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint venv clean
+ARGS ?=
+
+.PHONY: train test lint venv clean
 
 venv: $(STAMP)
 
@@ -16,6 +19,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet torch==2.13.0
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
+
+train: $(STAMP)
+	$(BIN)/python -m mamecs.train $(ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

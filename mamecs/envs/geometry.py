@@ -307,9 +307,10 @@ def union_area_simpson(
     whole area. The rest is integrated over x with adaptive Simpson, f(x) being the total
     length of the union of chords at x. The x-axis is first cut at every circle's extent and
     every intersection point, where f has a kink. ``eps`` is the absolute tolerance on the
-    area, shared over the pieces in proportion to their width. Every piece is halved at least
-    ``min_depth`` times before Simpson's error estimate is trusted: at a circle's extreme
-    f grows like a square root, and a single coarse estimate can agree with itself by chance.
+    area, shared over the pieces in proportion to their width. A piece that ends at a circle's
+    leftmost or rightmost point is halved at least ``min_depth`` times before Simpson's error
+    estimate is trusted: there f grows like a square root, and a single coarse estimate can
+    agree with itself by chance. Elsewhere f is smooth and the estimate is trusted at once.
     The refinement is breadth-first and batched (every open interval is evaluated in one
     call), but it is the same algorithm.
     """
@@ -375,6 +376,10 @@ def union_area_simpson(
         return _chord_union_length_chunked(x, c, r, ylim)
 
     tol = eps * (b - a) / (b - a).sum()
+    extremes = np.concatenate([c[:, 0] - r, c[:, 0] + r])
+    if box is not None:
+        extremes = np.clip(extremes, xmin, xmax)
+    forced = np.where(np.isin(a, extremes) | np.isin(b, extremes), min_depth, 0)
     m = 0.5 * (a + b)
     fa, fm, fb = np.split(f(np.concatenate([a, m, b])), 3)
     whole = (b - a) / 6.0 * (fa + 4.0 * fm + fb)
@@ -386,7 +391,7 @@ def union_area_simpson(
         left = (m - a) / 6.0 * (fa + 4.0 * flm + fm)
         right = (b - m) / 6.0 * (fm + 4.0 * frm + fb)
         delta = left + right - whole
-        done = ((np.abs(delta) <= 15.0 * tol) & (depth >= min_depth)) | (depth == max_depth)
+        done = ((np.abs(delta) <= 15.0 * tol) & (forced <= 0)) | (depth == max_depth)
         total += float(np.sum((left + right + delta / 15.0)[done]))
         go = ~done
         # Children: [a, m] with midpoint lm and [m, b] with midpoint rm, each with half the tol.
@@ -402,6 +407,7 @@ def union_area_simpson(
         )
         whole = np.concatenate([left[go], right[go]])
         tol = np.concatenate([tol[go], tol[go]]) / 2.0
+        forced = np.concatenate([forced[go], forced[go]]) - 1
     return total
 
 

@@ -1,0 +1,4 @@
+# Arrivals up to 16 agents: the paper's Fig. 5.
+preset: explore16
+num_envs: 12
+overrides: {}

@@ -1,0 +1,355 @@
+"""The shared multi-head attention critic of MAMECS (paper §3.2-3.3, SPEC §2; MAAC's design).
+
+For every agent slot i of a batch of joint observations and actions, batched over agents and
+heads (no Python loop over either):
+
+    e_j = g(o_j, a_j)                                  state-action encoder, keys and values
+    s_i = s(o_i)                                       state-only encoder, queries and Q head
+    alpha_ij^h = softmax_{j active, j != i}(W_q^h s_i . W_k^h e_j / sqrt(d))        eq. (3)
+    x_i = Concat_h sum_j alpha_ij^h LeakyReLU(W_v^h e_j + b_v^h)                     eq. (2)
+    q_all_i = f(s_i, x_i) in R^{|A|},   Q_i(o, a) = q_all_i[a_i]                     eq. (1)
+
+Where the paper writes f_i(g_i(o_i, a_i), x_i), the Q head takes the state-only encoding s_i,
+as MAAC's code does: q_all_i then holds Q_i(o, (a', a_\\i)) for every action a' of agent i with
+the others' actions fixed, which makes the counterfactual baseline
+b(o, a_\\i) = sum_a' pi(a'|o_i) Q_i(o, (a', a_\\i)) exact (eq. 7) in one forward pass. Queries
+come from s_i for the same reason: agent i's own action reaches Q_i only through the gather.
+
+MAAC's stabilisers, named and switchable here: ``grad_scale_shared`` (the 1/N scaling of the
+gradients of the modules every agent's Q flows through) and ``attention_logit_reg`` (the
+penalty on squared attention logits, left in ``last_logit_penalty`` for the loss to add).
+The other two live elsewhere: gradient-norm clipping in the trainer's optimiser step and
+reward normalisation in the loss (``MAMECSLoss(reward_scale=...)``) or the trainer.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+OBSERVATION_KEY: NestedKey = ("agents", "observation")
+ACTION_KEY: NestedKey = ("agents", "action")
+MASK_KEY: NestedKey = ("agents", "mask")
+STATE_ACTION_VALUE_ALL_KEY: NestedKey = ("agents", "state_action_value_all")
+ATTENTION_KEY: NestedKey = ("agents", "attention")
+
+
+def scale_grad(tensor: torch.Tensor, scale: float) -> torch.Tensor:
+    """``tensor`` unchanged forward; its gradient multiplied by ``scale`` through a hook.
+
+    The hook sits on a view made at each call, not on the parameter itself, so it survives
+    deep copies, ``TensorDictParams.to_module`` swaps and state-dict loads.
+    """
+    if scale == 1.0 or not (torch.is_grad_enabled() and tensor.requires_grad):
+        return tensor
+    view = tensor.view_as(tensor)
+    view.register_hook(lambda grad: grad * scale)
+    return view
+
+
+class AgentLinear(nn.Module):
+    """An affine map applied to every agent slot: shared weights, or one set per agent.
+
+    Args:
+        in_features: input width.
+        out_features: output width.
+        n_agents: None shares one ``[out, in]`` weight across slots (the layout of
+            ``nn.Linear``); an int stacks one weight per slot, ``[n_agents, out, in]``.
+        bias: whether to add a bias.
+
+    Shapes: input ``[..., N, in]``, output ``[..., N, out]``.
+    """
+
+    def __init__(
+        self, in_features: int, out_features: int, n_agents: int | None = None, bias: bool = True
+    ) -> None:
+        super().__init__()
+        self.in_features, self.out_features, self.n_agents = in_features, out_features, n_agents
+        lead = () if n_agents is None else (n_agents,)
+        self.weight = nn.Parameter(torch.empty(*lead, out_features, in_features))
+        self.bias = nn.Parameter(torch.empty(*lead, out_features)) if bias else None
+        self.grad_scale = 1.0
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # nn.Linear's initialisation, drawn for each agent's slice on its own.
+        for weight in self.weight.data.view(-1, self.out_features, self.in_features):
+            nn.init.kaiming_uniform_(weight, a=math.sqrt(5))
+        if self.bias is not None:
+            bound = 1.0 / math.sqrt(self.in_features)
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        weight = scale_grad(self.weight, self.grad_scale)
+        bias = None if self.bias is None else scale_grad(self.bias, self.grad_scale)
+        if self.n_agents is None:
+            return F.linear(x, weight, bias)
+        out = torch.einsum("...ni,noi->...no", x, weight)
+        return out if bias is None else out + bias
+
+    def extra_repr(self) -> str:
+        return f"{self.in_features}, {self.out_features}, n_agents={self.n_agents}"
+
+
+def attention_mask(mask: torch.Tensor) -> torch.Tensor:
+    """Which j agent i attends to: the *other active* agents, ``[B, N, N]`` bool.
+
+    Rows of inactive agents are all False, so they receive a zero message.
+    """
+    n = mask.shape[-1]
+    not_self = ~torch.eye(n, dtype=torch.bool, device=mask.device)
+    return mask[..., :, None] & mask[..., None, :] & not_self
+
+
+def masked_softmax(logits: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """Softmax over the last dim restricted to ``allowed``; rows with nothing allowed are 0.
+
+    Filling with the dtype's lowest finite value (not -inf) keeps an empty row finite: it
+    softmaxes to a uniform row that the final multiply zeroes, so neither the value nor the
+    gradient is ever NaN.
+    """
+    filled = logits.masked_fill(~allowed, torch.finfo(logits.dtype).min)
+    return torch.softmax(filled, dim=-1) * allowed
+
+
+def attention_entropy(
+    attention: torch.Tensor, mask: torch.Tensor, per_agent: bool = True
+) -> torch.Tensor:
+    """Mean entropy (nats) of each agent's attention over the other active agents.
+
+    Args:
+        attention: ``[B, H, N, N]``, rows over the attended agents j (zero off the active
+            others), as returned by ``AttentionCritic``.
+        mask: ``[B, N]`` bool, the active slots.
+        per_agent: True gives ``[H, N]``, the mean over the batch entries where slot i is
+            active with at least one active other (NaN for a slot that never is); False gives
+            ``[H]``, the mean over all such agent-samples.
+
+    Agents without an active other are left out: they attend to nobody, so their attention
+    has no distribution. Uniform attention over k others has entropy log k.
+    """
+    logs = torch.log(attention.clamp_min(torch.finfo(attention.dtype).tiny))
+    entropy = -(attention * logs).sum(-1)  # [B, H, N]
+    counted = (attention_mask(mask).sum(-1) > 0).to(entropy.dtype)[:, None, :]  # [B, 1, N]
+    total = (entropy * counted).sum(0)  # [H, N]
+    count = counted.sum(0)  # [1, N]
+    if per_agent:
+        return total / count  # 0 / 0 = NaN marks a slot with no sample
+    return total.sum(-1) / count.sum().clamp_min(1.0)
+
+
+class AttentionCritic(nn.Module):
+    """The MAMECS/MAAC multi-head attention critic, batched over agents and heads.
+
+    Args:
+        obs_dim: D, the width of one agent's observation.
+        action_dim: |A|, the number of discrete actions (actions come in one-hot).
+        n_agents: N, the number of agent slots.
+        hidden_dim: width of the encodings and of the Q head (paper: 128).
+        n_heads: H, attention heads (paper: 4); each has width ``hidden_dim // n_heads``.
+        shared_encoders: True shares the encoders g, s and the Q head f across slots (the
+            agents are interchangeable slots); False gives each slot its own. The attention
+            projections W_q, W_k, W_v are always shared, as in MAAC.
+        grad_scale_shared: scale by 1/N the gradients of the state-action encoder and the
+            attention projections, which every agent's Q_i flows through (MAAC's
+            ``scale_shared_grads``); N is the number of slots.
+        attention_logit_reg: coefficient of MAAC's penalty on the squared (unscaled)
+            attention logits; 0 disables it. MAAC uses 1e-3.
+
+    ``forward(obs [B, N, D], action [B, N, |A|], mask [B, N])`` returns
+    ``(q_all [B, N, |A|], attention [B, H, N, N])``. Inactive slots get ``q_all = 0`` and
+    zero attention rows; an active agent with no active other gets a zero message x_i.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        n_agents: int,
+        hidden_dim: int = 128,
+        n_heads: int = 4,
+        shared_encoders: bool = True,
+        grad_scale_shared: bool = True,
+        attention_logit_reg: float = 0.0,
+    ) -> None:
+        super().__init__()
+        if n_heads < 1 or hidden_dim % n_heads != 0:
+            raise ValueError(
+                f"n_heads={n_heads} must be >= 1 and divide hidden_dim={hidden_dim}: "
+                "each head takes an equal part of the encoding"
+            )
+        self.obs_dim, self.action_dim, self.n_agents = obs_dim, action_dim, n_agents
+        self.hidden_dim, self.n_heads = hidden_dim, n_heads
+        self.head_dim = hidden_dim // n_heads
+        self.shared_encoders = shared_encoders
+        self.attention_logit_reg = attention_logit_reg
+        per_agent = None if shared_encoders else n_agents
+        self.sa_encoder = AgentLinear(obs_dim + action_dim, hidden_dim, per_agent)  # g
+        self.state_encoder = AgentLinear(obs_dim, hidden_dim, per_agent)  # s
+        # The H heads' W^h stacked along the output dim: rows h*d:(h+1)*d are head h.
+        self.query = AgentLinear(hidden_dim, hidden_dim, bias=False)
+        self.key = AgentLinear(hidden_dim, hidden_dim, bias=False)
+        self.value = AgentLinear(hidden_dim, hidden_dim)
+        self.q_fc1 = AgentLinear(2 * hidden_dim, hidden_dim, per_agent)  # f, two layers
+        self.q_fc2 = AgentLinear(hidden_dim, action_dim, per_agent)
+        self.grad_scale_shared = grad_scale_shared
+        self.last_logit_penalty: torch.Tensor | None = None
+
+    @property
+    def shared_modules(self) -> tuple[AgentLinear, ...]:
+        """The modules every agent's Q_i flows through (MAAC's ``shared_modules``)."""
+        return (self.sa_encoder, self.query, self.key, self.value)
+
+    @property
+    def grad_scale_shared(self) -> bool:
+        return self._grad_scale_shared
+
+    @grad_scale_shared.setter
+    def grad_scale_shared(self, value: bool) -> None:
+        self._grad_scale_shared = bool(value)
+        for module in self.shared_modules:
+            module.grad_scale = 1.0 / self.n_agents if value else 1.0
+
+    def forward(
+        self, obs: torch.Tensor, action: torch.Tensor, mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q for every action of every agent, and the attention weights.
+
+        Args:
+            obs: ``[B, N, D]`` observations.
+            action: ``[B, N, |A|]`` one-hot actions (float).
+            mask: ``[B, N]`` bool, active slots.
+
+        Returns:
+            q_all ``[B, N, |A|]`` and attention ``[B, H, N, N]`` (row i: alpha_i.^h).
+        """
+        *batch, n, _ = obs.shape
+        h, d = self.n_heads, self.head_dim
+        mask = mask.to(torch.bool)
+        leaky = F.leaky_relu
+        e = leaky(self.sa_encoder(torch.cat([obs, action.to(obs.dtype)], -1)))  # [B, N, hid]
+        s = leaky(self.state_encoder(obs))  # [B, N, hid]
+
+        def heads(x: torch.Tensor) -> torch.Tensor:  # [B, N, H*d] -> [B, H, N, d]
+            return x.reshape(*batch, n, h, d).transpose(-3, -2)
+
+        query, key = heads(self.query(s)), heads(self.key(e))
+        value = heads(leaky(self.value(e)))
+        logits = query @ key.transpose(-1, -2)  # [B, H, N, N]
+        allowed = attention_mask(mask).unsqueeze(-3)  # [B, 1, N, N]
+        # Scaled dot product, as MAAC and "Attention is all you need" do (eq. 3 is unscaled).
+        attention = masked_softmax(logits / math.sqrt(d), allowed)
+        message = (attention @ value).transpose(-3, -2).reshape(*batch, n, h * d)  # x_i
+        hidden = leaky(self.q_fc1(torch.cat([s, message], -1)))
+        q_all = self.q_fc2(hidden) * mask[..., None]
+        self.last_logit_penalty = self._logit_penalty(logits, allowed, mask)
+        return q_all, attention
+
+    def _logit_penalty(
+        self, logits: torch.Tensor, allowed: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor | None:
+        """MAAC's regulariser: coef * sum_h mean_{active i} mean_{j} (logit_ij^h)^2."""
+        if not self.attention_logit_reg:
+            return None
+        allowed = allowed.to(logits.dtype)
+        per_agent = (logits.square() * allowed).sum(-1) / allowed.sum(-1).clamp_min(1.0)
+        active = mask.to(logits.dtype).unsqueeze(-2)  # [B, 1, N]
+        return self.attention_logit_reg * (per_agent * active).sum() / active.sum().clamp_min(1.0)
+
+
+class DiscreteActionCritic(nn.Module):
+    """Adapts a one-hot critic to the tensordict layout: integer actions in, agent-major out.
+
+    Args:
+        critic: a module with ``AttentionCritic``'s forward signature and an ``action_dim``.
+
+    ``forward(obs [B, N, D], action int [B, N], mask [B, N])`` returns
+    ``(q_all [B, N, |A|], attention [B, N, H, N] or None)``: the attention is transposed so
+    that agent i's rows over all heads sit at index i of the agent dim, which lets it live
+    under ``"agents"`` next to the other per-agent entries (``agent_attention`` undoes it). A
+    critic without attention may return ``(q_all, None)``.
+    """
+
+    def __init__(self, critic: nn.Module) -> None:
+        super().__init__()
+        self.critic = critic
+        self.action_dim = int(critic.action_dim)
+
+    def forward(
+        self, obs: torch.Tensor, action: torch.Tensor, mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if action.dtype.is_floating_point or action.shape != obs.shape[:-1]:
+            raise NotImplementedError(
+                f"the discrete critic takes integer actions of shape {tuple(obs.shape[:-1])} "
+                f"in [0, {self.action_dim}), got {action.dtype} {tuple(action.shape)}: "
+                "continuous actions are not supported by this critic"
+            )
+        one_hot = F.one_hot(action.long(), self.action_dim).to(obs.dtype)
+        q_all, attention = self.critic(obs, one_hot, mask)
+        return q_all, None if attention is None else agent_attention(attention)
+
+
+def agent_attention(attention: torch.Tensor) -> torch.Tensor:
+    """Swaps the head and agent dims: ``[B, H, N, N]`` <-> ``[B, N, H, N]``."""
+    return attention.transpose(-3, -2)
+
+
+class CriticModule(TensorDictModuleBase):
+    """A discrete-action critic as a tensordict module, the form ``MAMECSLoss`` calls.
+
+    Reads ``("agents", "observation")`` [B, N, D], ``("agents", "action")`` int [B, N] and
+    ``("agents", "mask")`` [B, N]; writes ``("agents", "state_action_value_all")``
+    [B, N, |A|] and, when the critic has attention, ``("agents", "attention")`` [B, N, H, N]
+    (agent-major, so it fits the ``[B, N]`` batch of ``"agents"``; ``agent_attention`` turns
+    it back to [B, H, N, N]).
+
+    Args:
+        critic: any module with ``AttentionCritic``'s forward signature (one-hot actions in,
+            ``(q_all, attention or None)`` out) and an ``action_dim`` attribute.
+        observation_key, action_key, mask_key: where the inputs are read.
+        value_key, attention_key: where the outputs are written.
+    """
+
+    def __init__(
+        self,
+        critic: nn.Module,
+        observation_key: NestedKey = OBSERVATION_KEY,
+        action_key: NestedKey = ACTION_KEY,
+        mask_key: NestedKey = MASK_KEY,
+        value_key: NestedKey = STATE_ACTION_VALUE_ALL_KEY,
+        attention_key: NestedKey = ATTENTION_KEY,
+    ) -> None:
+        super().__init__()
+        self.module = DiscreteActionCritic(critic)
+        self.set_keys(observation_key, action_key, mask_key, value_key, attention_key)
+
+    def set_keys(
+        self,
+        observation_key: NestedKey,
+        action_key: NestedKey,
+        mask_key: NestedKey,
+        value_key: NestedKey,
+        attention_key: NestedKey,
+    ) -> None:
+        """Where the inputs are read and the outputs written."""
+        self.in_keys = [observation_key, action_key, mask_key]
+        self.out_keys = [value_key, attention_key]
+
+    @property
+    def critic(self) -> nn.Module:
+        """The wrapped critic (one-hot actions)."""
+        return self.module.critic
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q_all, attention = self.module(*(tensordict.get(key) for key in self.in_keys))
+        value_key, attention_key = self.out_keys
+        tensordict.set(value_key, q_all)
+        if attention is not None:
+            tensordict.set(attention_key, attention)
+        return tensordict
