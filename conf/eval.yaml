@@ -1,6 +1,7 @@
 # mamecs-eval checkpoint=PATH episodes=1000 output=PATH.json
 defaults:
   - eval_schema
+  - override hydra/job_logging: disabled  # print the JSON only, leave no log file behind
   - _self_
 
 hydra:

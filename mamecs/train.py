@@ -227,15 +227,13 @@ def _loss_stats(terms) -> dict[str, float]:
     for key in ("loss_critic", "loss_actor", "loss_alpha", "entropy", "alpha", "q_mean"):
         if key in terms.keys():
             stats[key] = float(terms[key].detach().mean())
-    if "attention_entropy" in terms.keys():
-        entropy = terms["attention_entropy"].detach()  # [H] or [H, N]
-        per_head = entropy if entropy.dim() == 1 else entropy.mean(-1)
-        for h, value in enumerate(per_head.reshape(-1).tolist()):
+    if "attention_entropy" in terms.keys():  # [H]
+        for h, value in enumerate(terms["attention_entropy"].detach().tolist()):
             stats[f"attention_entropy/head{h}"] = value
-        if entropy.dim() == 2:
-            for h, row in enumerate(entropy.tolist()):
-                for i, value in enumerate(row):
-                    stats[f"attention_entropy/head{h}/agent{i}"] = value
+    if "attention_entropy_per_agent" in terms.keys():  # [H, N], NaN for slots never seen
+        for h, row in enumerate(terms["attention_entropy_per_agent"].detach().tolist()):
+            for i, value in enumerate(row):
+                stats[f"attention_entropy/head{h}/agent{i}"] = value
     return stats
 
 

@@ -3,9 +3,14 @@ import os
 import torch
 from hypothesis import HealthCheck, settings
 
-# CI runs on 2 cores: keep property tests bounded and free of wall-clock deadlines.
+# CI runs on 2 cores: keep property tests bounded, free of wall-clock deadlines and
+# derandomized (the same examples every run); HYPOTHESIS_PROFILE=dev searches wider.
 settings.register_profile(
-    "ci", max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+    "ci",
+    max_examples=40,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
 )
 settings.register_profile("dev", max_examples=200, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))

@@ -1,0 +1,394 @@
+"""Stepping speed of ExplorationEnv against VMAS dispersion and MPE2 simple_spread, one run.
+
+    python experiments/bench_env.py            # the full table (a few minutes on 2 cores)
+    python experiments/bench_env.py --quick    # small sizes and short windows, for a smoke run
+
+What is timed, for every simulator alike: windows of ``--steps`` (default 60, one whole episode)
+env steps with uniformly random discrete actions, each window starting with the simulator's
+reset, which is timed too. Drawing the random actions is timed as well. Windows repeat until at
+least ``--min-seconds`` (default 1 s) have been timed, and at least one whole window; a short
+untimed warm-up (reset and 3 steps) comes first. No window runs past the 60-step episode, so no
+simulator needs an auto-reset. Time is ``time.perf_counter`` around each window (after a CUDA
+synchronize on a GPU).
+
+* ours: ``ExplorationEnv`` through TorchRL's public ``env.step(td)`` (spec and done-key handling
+  and the default action validation included), explore4 preset for 4 agents, explore16 for 16.
+  An env-step is one environment advanced one step; agent-steps count the agents that acted,
+  i.e. the active slots. With explore16 the team grows from 4 agents by arrival waves, so the
+  "episode" rows report active-agent-steps, and an "after step 24" variant times steps 25-60
+  only (reset and the first 24 steps untimed), when the arrival waves are over. Arrivals at an
+  occupied arrival point are dropped, so even then fewer than 16 slots are active on average
+  (the "mean active" column). The step is dense over all slots, active or not, so its cost
+  does not depend on how many are active.
+* VMAS ``dispersion`` (N agents, N food, no collisions), batched over ``num_envs`` on the same
+  device; its discrete action space is Discrete(9) per agent (3 x 3 with diagonals), read from
+  ``env.action_space``. VMAS loops over agents (and here food) in Python at every step.
+* MPE2 ``simple_spread`` (N agents, N landmarks, ``max_cycles=60``), PettingZoo parallel API,
+  one env, actions from ``action_space(agent).sample()``. MPE2 is not batched: its number is a
+  single-env loop, and the 64 / 1024 comparisons reuse it (a Python loop over K copies costs K
+  times as much per batched step, at the same env-steps/s).
+* adapter: our PettingZoo ``ExplorationParallelEnv`` (one env, on the CPU, dict API, actions
+  from its action spaces) against the same MPE2 numbers.
+
+Every ratio is between numbers of this run. torch uses as many threads as there are cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import math
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mamecs.envs.config import ExplorationConfig
+from mamecs.envs.exploration import ExplorationEnv
+
+AGENTS = (4, 16)
+EPISODE = 60  # the exploration episode; MPE2 runs with max_cycles = EPISODE
+WARMUP_STEPS = 3
+
+# A window runs that many env steps and returns (steps done, agent-steps done over all envs).
+Window = Callable[[int], tuple[int, int]]
+
+
+@dataclass
+class Timing:
+    steps: int  # batched steps timed
+    agent_steps: int  # agents that acted, summed over steps and envs
+    seconds: float
+    num_envs: int
+
+    @property
+    def env_steps_per_s(self) -> float:
+        return self.steps * self.num_envs / self.seconds
+
+    @property
+    def agent_steps_per_s(self) -> float:
+        return self.agent_steps / self.seconds
+
+    @property
+    def mean_agents(self) -> float:
+        return self.agent_steps / (self.steps * self.num_envs)
+
+
+@dataclass
+class Row:
+    simulator: str
+    variant: str
+    n_agents: int  # agent slots
+    num_envs: int
+    timing: Timing | None  # None: skipped, see note
+    note: str = ""
+
+
+def measure(
+    window: Window,
+    n_steps: int,
+    num_envs: int,
+    min_seconds: float,
+    setup: Callable[[], None] | None = None,
+) -> Timing:
+    """Times ``window(n_steps)`` until >= ``min_seconds`` in all; ``setup()`` runs untimed first."""
+    if setup is not None:
+        setup()
+    window(min(WARMUP_STEPS, n_steps))
+    steps = agent_steps = 0
+    seconds = 0.0
+    while steps == 0 or seconds < min_seconds:
+        if setup is not None:
+            setup()
+        start = time.perf_counter()
+        done, acted = window(n_steps)
+        seconds += time.perf_counter() - start
+        steps += done
+        agent_steps += acted
+    return Timing(steps, agent_steps, seconds, num_envs)
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+# ---------------------------------------------------------------------- simulators
+def bench_ours(
+    n_agents: int, num_envs: int, device: torch.device, n_steps: int, min_seconds: float
+) -> list[Row]:
+    """ExplorationEnv: the whole-episode window, and for explore16 also steps after arrivals."""
+    config = ExplorationConfig.explore4() if n_agents == 4 else ExplorationConfig.explore16()
+    env = ExplorationEnv(config, num_envs=num_envs, device=device, seed=0)
+    gen = torch.Generator(device=env.device).manual_seed(0)
+    shape = (num_envs, env.n_agents)
+    state = {"td": env.reset()}
+
+    def run(n: int) -> tuple[int, int]:
+        td = state["td"]
+        acting = torch.zeros((), dtype=torch.int64, device=env.device)
+        for _ in range(n):
+            action = torch.randint(0, config.n_actions, shape, generator=gen, device=env.device)
+            td.set(("agents", "action"), action)
+            acting += env.active.sum()  # the agents acting in this step
+            env.step(td)
+        return n, int(acting)  # .item() synchronizes
+
+    def episode(n: int) -> tuple[int, int]:
+        state["td"] = env.reset()
+        return run(n)
+
+    rows = [
+        Row(
+            "ours",
+            "episode",
+            n_agents,
+            num_envs,
+            measure(episode, n_steps, num_envs, min_seconds),
+        )
+    ]
+    waves = math.ceil((config.n_agents_max - config.n_agents_initial) / config.arrivals_per_wave)
+    filled = waves * config.arrival_every  # the step of the last arrival wave (24 for explore16)
+    if 0 < filled < EPISODE:
+
+        def fast_forward() -> None:
+            state["td"] = env.reset()
+            run(filled)
+
+        timing = measure(run, min(n_steps, EPISODE - filled), num_envs, min_seconds, fast_forward)
+        rows.append(Row("ours", f"after step {filled}", n_agents, num_envs, timing))
+    return rows
+
+
+def bench_vmas(
+    n_agents: int, num_envs: int, device: torch.device, n_steps: int, min_seconds: float
+) -> Row:
+    """VMAS dispersion, batched, random discrete actions for each agent of the agent list."""
+    try:
+        import vmas
+    except ImportError as error:
+        return Row("VMAS dispersion", "episode", n_agents, num_envs, None, f"skipped: {error}")
+    env = vmas.make_env(
+        "dispersion",
+        num_envs=num_envs,
+        device=device,
+        continuous_actions=False,
+        seed=0,
+        n_agents=n_agents,
+    )
+    sizes = [space.n for space in env.action_space.spaces]  # Discrete(9), not 5
+    gen = torch.Generator(device=device).manual_seed(0)
+
+    def episode(n: int) -> tuple[int, int]:
+        env.reset()
+        for _ in range(n):
+            env.step(
+                [torch.randint(0, k, (num_envs,), generator=gen, device=device) for k in sizes]
+            )
+        sync(device)
+        return n, n * num_envs * n_agents  # every agent acts at every step
+
+    timing = measure(episode, n_steps, num_envs, min_seconds)
+    return Row("VMAS dispersion", "episode", n_agents, num_envs, timing)
+
+
+def run_pettingzoo(env, n: int) -> tuple[int, int]:
+    """Reset and up to ``n`` steps of a PettingZoo parallel env, actions from its spaces."""
+    env.reset()
+    steps = acted = 0
+    for _ in range(n):
+        if not env.agents:  # the episode is over
+            break
+        actions = {agent: env.action_space(agent).sample() for agent in env.agents}
+        env.step(actions)
+        steps += 1
+        acted += len(actions)
+    return steps, acted
+
+
+def seed_pettingzoo(env) -> None:
+    env.reset(seed=0)
+    for k, agent in enumerate(env.possible_agents):
+        env.action_space(agent).seed(k)
+
+
+def bench_mpe2(n_agents: int, n_steps: int, min_seconds: float) -> Row:
+    """MPE2 simple_spread, one env (MPE2 is not batched)."""
+    try:
+        from mpe2 import simple_spread_v3
+    except ImportError as error:
+        return Row("MPE2 simple_spread", "episode", n_agents, 1, None, f"skipped: {error}")
+    env = simple_spread_v3.parallel_env(N=n_agents, max_cycles=EPISODE, continuous_actions=False)
+    seed_pettingzoo(env)
+    timing = measure(lambda n: run_pettingzoo(env, n), n_steps, 1, min_seconds)
+    return Row("MPE2 simple_spread", "episode", n_agents, 1, timing, "single env")
+
+
+def bench_adapter(n_agents: int, n_steps: int, min_seconds: float) -> Row:
+    """Our PettingZoo adapter, one env on the CPU."""
+    try:
+        from mamecs.envs.pettingzoo import ExplorationParallelEnv
+    except ImportError as error:
+        return Row("ours PettingZoo", "episode", n_agents, 1, None, f"skipped: {error}")
+    config = ExplorationConfig.explore4() if n_agents == 4 else ExplorationConfig.explore16()
+    env = ExplorationParallelEnv(config, seed=0)
+    seed_pettingzoo(env)
+    timing = measure(lambda n: run_pettingzoo(env, n), n_steps, 1, min_seconds)
+    return Row("ours PettingZoo", "episode", n_agents, 1, timing, "single env, CPU")
+
+
+# ---------------------------------------------------------------------- report
+def fmt(x: float) -> str:
+    return f"{x:,.0f}" if abs(x) >= 100 else f"{x:.3g}"
+
+
+def ratio(a: Timing | None, b: Timing | None, agents: bool = False) -> str:
+    if a is None or b is None:
+        return "-"
+    if agents:
+        return f"{a.agent_steps_per_s / b.agent_steps_per_s:.2f}x"
+    return f"{a.env_steps_per_s / b.env_steps_per_s:.2f}x"
+
+
+def speed(t: Timing | None, agents: bool = False) -> str:
+    if t is None:
+        return "-"
+    return fmt(t.agent_steps_per_s if agents else t.env_steps_per_s)
+
+
+def print_all(rows: list[Row]) -> None:
+    print("\n## Every measurement (windows start with a timed reset unless the variant says not)")
+    print(
+        "| simulator | variant | agent slots | mean active | num_envs | env-steps/s "
+        "| agent-steps/s | timed steps | timed s | note |"
+    )
+    print("|---" * 10 + "|")
+    for r in rows:
+        t = r.timing
+        if t is None:
+            cells = [r.simulator, r.variant, r.n_agents, "-", r.num_envs, *"----", r.note]
+            print("| " + " | ".join(map(str, cells)) + " |")
+            continue
+        print(
+            f"| {r.simulator} | {r.variant} | {r.n_agents} | {t.mean_agents:.2f} | {r.num_envs} "
+            f"| {fmt(t.env_steps_per_s)} | {fmt(t.agent_steps_per_s)} | {t.steps} "
+            f"| {t.seconds:.2f} | {r.note} |"
+        )
+
+
+def print_ratios(ours: list[Row], vmas: dict, mpe2: dict) -> None:
+    print("\n## Ours against VMAS dispersion (same num_envs) and MPE2 simple_spread (single env †)")
+    print(
+        "| agents | num_envs | ours variant | ours env-steps/s | VMAS env-steps/s "
+        "| MPE2 env-steps/s † | ours/VMAS env | ours/VMAS agent | ours/MPE2 env "
+        "| ours/MPE2 agent |"
+    )
+    print("|---" * 10 + "|")
+    for r in ours:
+        v, m = vmas.get((r.n_agents, r.num_envs)), mpe2.get(r.n_agents)
+        print(
+            f"| {r.n_agents} | {r.num_envs} | {r.variant} | {speed(r.timing)} | {speed(v)} "
+            f"| {speed(m)} | {ratio(r.timing, v)} | {ratio(r.timing, v, agents=True)} "
+            f"| {ratio(r.timing, m)} | {ratio(r.timing, m, agents=True)} |"
+        )
+    print(
+        "\n† MPE2 is not batched: its figure is one env stepped in a Python loop, used as is for "
+        "every num_envs. Agent ratios compare our active-agent-steps with all N agents of the "
+        "others."
+    )
+
+
+def print_adapter(adapter: dict, mpe2: dict) -> None:
+    print("\n## Our PettingZoo adapter against MPE2 simple_spread (both one env, dict API)")
+    print(
+        "| agents | adapter env-steps/s | MPE2 env-steps/s | adapter/MPE2 env "
+        "| adapter agent-steps/s | MPE2 agent-steps/s | adapter/MPE2 agent |"
+    )
+    print("|---" * 7 + "|")
+    for n in AGENTS:
+        a, m = adapter.get(n), mpe2.get(n)
+        print(
+            f"| {n} | {speed(a)} | {speed(m)} | {ratio(a, m)} | {speed(a, agents=True)} "
+            f"| {speed(m, agents=True)} | {ratio(a, m, agents=True)} |"
+        )
+
+
+def version(package: str) -> str:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return "absent"
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+    except OSError:
+        names = []
+    return names[0] if names else platform.processor() or platform.machine()
+
+
+def machine_line(device: torch.device, cores: int) -> str:
+    gpu = f", GPU {torch.cuda.get_device_name(device)}" if device.type == "cuda" else ""
+    packages = ("torchrl", "tensordict", "vmas", "mpe2", "pettingzoo")
+    return (
+        f"machine: {cpu_model()}, {cores} cores, torch "
+        f"{torch.__version__} with {torch.get_num_threads()} threads (set to the core count), "
+        f"python {platform.python_version()}, numpy {np.__version__}, "
+        + ", ".join(f"{p} {version(p)}" for p in packages)
+        + f"; device {device}{gpu}"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="num_envs 1 and 64, 10-step windows")
+    parser.add_argument(
+        "--steps", type=int, default=None, help=f"env steps per timed window, 1-{EPISODE}"
+    )
+    parser.add_argument("--device", default="cpu", help="device of ours and VMAS (cpu, cuda)")
+    parser.add_argument("--min-seconds", type=float, default=None, help="timed per configuration")
+    parser.add_argument("--num-envs", type=int, nargs="+", default=None, help="batch sizes")
+    args = parser.parse_args()
+    n_steps = args.steps or (10 if args.quick else EPISODE)
+    if not 1 <= n_steps <= EPISODE:
+        parser.error(f"--steps must be in [1, {EPISODE}], got {n_steps}")
+    min_seconds = args.min_seconds if args.min_seconds is not None else (0.2 if args.quick else 1.0)
+    sizes = args.num_envs or ([1, 64] if args.quick else [1, 64, 1024])
+    device = torch.device(args.device)
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    torch.set_num_threads(cores)
+    print(machine_line(device, cores))
+    print(f"windows of {n_steps} steps (reset included), >= {min_seconds} s per configuration")
+
+    def progress(text: str) -> None:
+        print(f"... {text}", file=sys.stderr, flush=True)
+
+    ours_rows, vmas_rows, mpe2_rows, adapter_rows = [], [], [], []
+    for n_agents in AGENTS:
+        for num_envs in sizes:
+            progress(f"ours, {n_agents} agents, {num_envs} envs")
+            ours_rows += bench_ours(n_agents, num_envs, device, n_steps, min_seconds)
+            progress(f"VMAS, {n_agents} agents, {num_envs} envs")
+            vmas_rows.append(bench_vmas(n_agents, num_envs, device, n_steps, min_seconds))
+        progress(f"MPE2, {n_agents} agents")
+        mpe2_rows.append(bench_mpe2(n_agents, n_steps, min_seconds))
+        progress(f"adapter, {n_agents} agents")
+        adapter_rows.append(bench_adapter(n_agents, n_steps, min_seconds))
+
+    print_all(ours_rows + vmas_rows + mpe2_rows + adapter_rows)
+    vmas = {(r.n_agents, r.num_envs): r.timing for r in vmas_rows}
+    mpe2 = {r.n_agents: r.timing for r in mpe2_rows}
+    print_ratios(ours_rows, vmas, mpe2)
+    print_adapter({r.n_agents: r.timing for r in adapter_rows}, mpe2)
+
+
+if __name__ == "__main__":
+    main()
