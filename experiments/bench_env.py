@@ -36,7 +36,6 @@ Every ratio is between numbers of this run. torch uses as many threads as there 
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import math
 import os
 import platform
@@ -47,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from machine import cpu_model, version
 
 from mamecs.envs.config import ExplorationConfig
 from mamecs.envs.exploration import ExplorationEnv
@@ -316,22 +316,6 @@ def print_adapter(adapter: dict, mpe2: dict) -> None:
             f"| {n} | {speed(a)} | {speed(m)} | {ratio(a, m)} | {speed(a, agents=True)} "
             f"| {speed(m, agents=True)} | {ratio(a, m, agents=True)} |"
         )
-
-
-def version(package: str) -> str:
-    try:
-        return importlib.metadata.version(package)
-    except importlib.metadata.PackageNotFoundError:
-        return "absent"
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-    except OSError:
-        names = []
-    return names[0] if names else platform.processor() or platform.machine()
 
 
 def machine_line(device: torch.device, cores: int) -> str:

@@ -20,12 +20,12 @@ than a 1-thread one, which would measure the neighbours, not the critic.
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import math
 import platform
 import time
 
 import torch
+from machine import cpu_model, version
 from tensordict import TensorDict
 from torchrl.objectives import SoftUpdate
 
@@ -135,22 +135,6 @@ def bench(n_agents: int, batch_size: int, updates: int, rounds: int, device) -> 
             f"| {n_agents} | {name} | {batch_size} | {1 / best[name]:.1f} | "
             f"{1e3 * best[name]:.1f} | {ratio if name == 'batched' else 1.0:.2f} | {gap:.1e} |"
         )
-
-
-def version(package: str) -> str:
-    try:
-        return importlib.metadata.version(package)
-    except importlib.metadata.PackageNotFoundError:
-        return "absent"
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
-    except OSError:
-        names = []
-    return names[0] if names else platform.processor() or platform.machine()
 
 
 def main() -> None:

@@ -11,14 +11,7 @@ RES = 128  # coarser coverage raster than the default 256: 4x less work, same be
 PRESETS = ("explore4", "explore16")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """The policies run many small ops, where a second thread buys little; on a busy machine
-    two threads waiting on each other ran these tests over ten times slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_env(preset: str = "explore4", num_envs: int = 4, seed: int = 0, **overrides):

@@ -16,13 +16,7 @@ from mamecs.modules import AttentionCritic, make_actor, make_policy_network
 B, N, D, A, H = 32, 4, 6, 5, 2
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny networks: one thread avoids OpenMP wake-up stalls on a busy 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def transition(seed: int = 0, batch: int = B, p_active: float = 0.7) -> TensorDict:

@@ -12,13 +12,7 @@ from mamecs.modules import make_actor, make_policy_network
 N, D = 6, 9
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny networks: one thread avoids OpenMP wake-up stalls on a busy 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def agents_td(mask: torch.Tensor, seed: int = 0) -> TensorDict:
