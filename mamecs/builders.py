@@ -29,7 +29,6 @@ class Learner:
 
     loss: MAMECSLoss
     actor: nn.Module  # samples ("agents", "action"); greedy under DETERMINISTIC
-    collect_policy: nn.Module
     actor_parameters: list[nn.Parameter]
     critic_parameters: list[nn.Parameter]
 
@@ -89,7 +88,6 @@ def build_learner(
     return Learner(
         loss=loss,
         actor=actor,
-        collect_policy=actor,
         actor_parameters=list(policy_network.parameters()),
         critic_parameters=list(critic.parameters()),
     )

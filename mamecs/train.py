@@ -62,7 +62,7 @@ def train(cfg: TrainConfig, run_dir: str | Path) -> dict[str, Any]:
 
     env = build_training_env(cfg.env, seed=cfg.seed, device=device)
     learner = build_learner(env, cfg.policy, cfg.critic, cfg.algorithm, device=device)
-    loss, actor, collect_policy = learner.loss, learner.actor, learner.collect_policy
+    loss, actor = learner.loss, learner.actor
     target_update = SoftUpdate(loss, tau=cfg.algorithm.tau)
     optim_actor = torch.optim.Adam(learner.actor_parameters, lr=cfg.algorithm.lr_actor)
     optim_critic = torch.optim.Adam(learner.critic_parameters, lr=cfg.algorithm.lr_critic)
@@ -112,7 +112,7 @@ def train(cfg: TrainConfig, run_dir: str | Path) -> dict[str, Any]:
         return {}
     collector = Collector(
         env,
-        collect_policy,
+        actor,
         frames_per_batch=cfg.collector.frames_per_batch,
         total_frames=remaining,
         init_random_frames=max(cfg.algorithm.warmup_frames - frames, 0),
