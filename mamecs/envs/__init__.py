@@ -10,11 +10,13 @@ from mamecs.envs.geometry import (
     union_area_simpson,
 )
 from mamecs.envs.kdtree import KDTree2D
+from mamecs.envs.pettingzoo import ExplorationParallelEnv
 
 __all__ = [
     "CoverageRaster",
     "ExplorationConfig",
     "ExplorationEnv",
+    "ExplorationParallelEnv",
     "KDTree2D",
     "lens_area",
     "repeated_coverage_reward",

@@ -1,34 +1,66 @@
 """The simulator's fast path for area: a batched coverage raster in torch.
 
 Each environment keeps a G x G grid of cells over the map; a cell is covered once the center
-of the cell has been inside some disc. Stamping the discs of every agent in every
-environment is two gathers and one scatter-add over a fixed stencil of cells around each disc,
-with no Python loop over environments or agents, and the covered count is kept as a running
+of the cell has been inside some disc. A disc covers, in each grid row it crosses, one
+contiguous run of cells, so a stamp works row by row: the run's ends come from the circle's
+equation and are then checked with the same float64 inside test a cell-by-cell rasteriser
+uses, so the runs agree with it exactly; the cells are read and written as 8-byte words, a
+few words per disc row, instead of one index per cell. Every disc of every environment is
+stamped at once, with no Python loop over either, and the covered count is kept as a running
 total instead of being re-summed over the grid. The error of this raster against the exact
 ``geometry.union_area`` is measured in ``tests/envs/test_coverage.py`` and
 ``experiments/bench_geometry.py``.
+
+The code keeps to what is fast in torch on a CPU: no comparisons of uint8 tensors, no mixed
+dtypes in one op, no ``torch.where`` on large tensors, no bool ``index_select``.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 
 DEFAULT_RESOLUTION = 256
-_PADDING = 255  # cell value outside the map: never seen, never fresh
-_MAX_CLAIMS = _PADDING - 1  # discs that may claim one cell in one stamp
+_WORD = 8  # cells per int64 word
+_MAX_CLAIMS = 254  # discs that may claim one cell in one stamp: a cell holds its claims, < 255
+_SHARED = -0x0101010101010102  # 0xFEFE...FE as int64: the bits of a byte counting 2 or more
+_HAIR = 1e-6  # in cells: moves a run's computed ends outward, past any float64 rounding
+
+
+@dataclass
+class _Layout:
+    """What stamping discs of one radius needs, whatever their centers."""
+
+    rows: torch.Tensor  # [R] int64, 0..R-1: a disc's rows from its first
+    row_words: torch.Tensor  # [R] int64, word offsets of those rows
+    window_words: torch.Tensor  # [R*W] int64, word offsets of every window word of a disc
+    runs: torch.Tensor  # [(8W + 1)^2, W] int64: row lo * (8W + 1) + hi + 1 has bytes lo..hi = 1
+    span: int  # 8W, cells per window
+    reach: int  # a run's cells lie within this many columns of the center's
+
+
+@dataclass
+class _DiscRows:
+    """Where the discs of one stamp lie: R grid rows per disc, a window of W words per row."""
+
+    words: torch.Tensor  # [B, N*R*W] int64, each window word's index within its env's cells
+    first_word: torch.Tensor  # [B*N*R] int64, each window's first word in the flattened cells
+    inside: torch.Tensor  # [B*N*R, W] int64, bytes 0/1: which cells of the window are inside
+    inside_count: torch.Tensor  # [B, N] float64, cells inside each disc
 
 
 class CoverageRaster:
     """Coverage grids for a batch of environments over the box (xmin, ymin, xmax, ymax).
 
-    State: ``cells`` [B, P*P] uint8 over the G x G map grid framed by a border of padding
-    cells (P = G + 2 * pad): 0 for an uncovered map cell, 1..254 for a covered one, 255 for
-    the padding, so a disc near the wall needs no bounds test. ``covered_cells`` [B] int64 is the
-    running count of covered map cells. Discs must be centered inside the box and no larger
-    than ``max_radius``.
+    State: ``cells`` [B, (G + 2 R) * S + 8 W] uint8, row-major with a row stride of S bytes (G
+    rounded up to whole words) and R blank rows above and below the map, so that every disc
+    row, even a stray disc's, has a row to read: 0 for an uncovered cell, the number of discs
+    that first covered it (>= 1) otherwise. Bytes outside the map are never set.
+    ``covered_cells`` [B] int64 is the running count of covered cells. Discs must be no
+    larger than ``max_radius``; a disc reaching past the box covers only the cells inside it.
     """
 
     def __init__(
@@ -57,19 +89,22 @@ class CoverageRaster:
         self.cell_height = (ymax - ymin) / g
         self.cell_area = self.cell_width * self.cell_height
         self.map_area = (xmax - xmin) * (ymax - ymin)
-        self.pad = (
-            max(math.ceil(max_radius / self.cell_width), math.ceil(max_radius / self.cell_height))
-            + 2
+        self.pad_rows, window_words = self._window(self.max_radius)
+        self.row_stride = -(-g // _WORD) * _WORD
+        self._words_per_env = (g + 2 * self.pad_rows) * self.row_stride // _WORD + window_words
+        self.cells = torch.zeros(
+            self.num_envs, self._words_per_env * _WORD, dtype=torch.uint8, device=self.device
         )
-        self._side = g + 2 * self.pad
-        blank = torch.full(
-            (self._side, self._side), _PADDING, dtype=torch.uint8, device=self.device
-        )
-        blank[self.pad : self.pad + g, self.pad : self.pad + g] = 0
-        self._blank = blank.reshape(1, -1)
-        self.cells = self._blank.repeat(self.num_envs, 1)
         self.covered_cells = torch.zeros(self.num_envs, dtype=torch.int64, device=self.device)
-        self._stencils: dict[float, tuple[torch.Tensor, torch.Tensor]] = {}
+        # Cell-center heights of the padded rows, as a cell-by-cell rasteriser computes them;
+        # rows off the map are infinitely far, so no disc has a run there.
+        far = torch.full((self.pad_rows,), math.inf, dtype=torch.float64)
+        centers = (torch.arange(g, dtype=torch.float64) + 0.5) * self.cell_height + ymin
+        self._row_y = torch.cat([far, centers, far]).to(self.device)
+        self._zero = torch.zeros((), dtype=torch.float64, device=self.device)
+        self._signs = torch.tensor([1.0, -1.0], dtype=torch.float64, device=self.device)
+        self._signs = self._signs.view(2, 1, 1, 1)
+        self._layouts: dict[float, _Layout] = {}
 
     # ------------------------------------------------------------------ queries
     @property
@@ -82,31 +117,44 @@ class CoverageRaster:
         """Covered fraction of the map per environment, [B]."""
         return self.covered_cells.to(torch.float32) * (self.cell_area / self.map_area)
 
+    def map_cells(self) -> torch.Tensor:
+        """A view of every environment's map cells, [B, G, G] uint8, row = y, column = x."""
+        g, s = self.resolution, self.row_stride
+        first = self.pad_rows * s
+        return self.cells[:, first : first + g * s].view(self.num_envs, g, s)[..., :g]
+
     def grid(self, env: int = 0) -> torch.Tensor:
         """The covered cells of one environment as a [G, G] bool image, row = y, column = x."""
-        p, g = self.pad, self.resolution
-        return self.cells[env].view(self._side, self._side)[p : p + g, p : p + g] > 0
+        return self.map_cells()[env].to(torch.bool)
 
-    def known_at(self, points: torch.Tensor) -> torch.Tensor:
-        """Whether each point [B, M, 2] lies in a covered cell or outside the map, [B, M]."""
-        g = self.resolution
-        col = ((points[..., 0] - self.box[0]) / self.cell_width).floor()
-        row = ((points[..., 1] - self.box[1]) / self.cell_height).floor()
-        in_map = (col >= 0) & (col < g) & (row >= 0) & (row < g)
-        col = col.clamp(0, g - 1).long() + self.pad
-        row = row.clamp(0, g - 1).long() + self.pad
-        value = self.cells.gather(1, row * self._side + col)
-        return ~in_map | (value > 0)
+    def known_around(self, centers: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        """Whether the points of a square grid around each center lie in a covered cell or
+        outside the map: ``centers`` [B, N, 2], ``offsets`` [P] the grid's steps along either
+        axis; returns [B, N, P, P] with point (i, j) at ``center + (offsets[j], offsets[i])``.
+
+        Rows and columns are found once per axis ([B, N, P]) and only combined for the lookup.
+        """
+        b, n = centers.shape[:2]
+        g, (xmin, ymin, _, _) = self.resolution, self.box
+        col = ((centers[..., 0:1] + offsets - xmin) / self.cell_width).floor_()  # [B, N, P]
+        row = ((centers[..., 1:2] + offsets - ymin) / self.cell_height).floor_()
+        col_off = (col < 0) | (col >= g)
+        row_off = (row < 0) | (row >= g)
+        col = col.clamp_(0, g - 1).long()
+        row = (row.clamp_(0, g - 1).long() + self.pad_rows) * self.row_stride
+        index = (row[..., :, None] + col[..., None, :]).view(b, -1)
+        known = self.cells.gather(1, index).view(b, n, offsets.numel(), -1).to(torch.bool)
+        return known.logical_or_(row_off[..., :, None] | col_off[..., None, :])
 
     # ------------------------------------------------------------------ updates
     def reset(self, mask: torch.Tensor | None = None) -> None:
         """Clears the environments where ``mask`` [B] is True (all when None)."""
         if mask is None:
-            self.cells.copy_(self._blank.expand_as(self.cells))
+            self.cells.zero_()
             self.covered_cells.zero_()
             return
         mask = mask.to(device=self.device, dtype=torch.bool).reshape(self.num_envs)
-        self.cells.copy_(torch.where(mask[:, None], self._blank, self.cells))
+        self.cells.masked_fill_(mask[:, None], 0)
         self.covered_cells.masked_fill_(mask, 0)
 
     def stamp(
@@ -122,85 +170,163 @@ class CoverageRaster:
         b, n = centers.shape[:2]
         if n > _MAX_CLAIMS:
             raise ValueError(f"at most {_MAX_CLAIMS} discs per environment, got {n}")
-        flat, inside = self._disc_cells(centers, active, radius)  # [B, N*W]
-        before = self.cells.gather(1, flat)
-        seen = inside & (before > 0) & (before != _PADDING)
-        fresh = inside & (before == 0)
-        # A fresh cell gets +1 from each disc that claims it, so afterwards it holds k.
-        self.cells.scatter_add_(1, flat, fresh.view(torch.uint8))
-        claims = self.cells.gather(1, flat)
-        # Cells outside every disc may still be uncovered (0 claims): clamp before dividing.
-        share = fresh.view(torch.uint8).to(torch.float32) / claims.to(torch.float32).clamp_(min=1)
-        self.covered_cells += share.sum(1).round().to(torch.int64)
-        new_area = share.view(b, n, -1).sum(-1).to(centers.dtype) * self.cell_area
-        seen_area = _count(seen.view(b, n, -1)).to(centers.dtype) * self.cell_area
-        return new_area, seen_area
+        rows = self._disc_rows(centers, active, radius)
+        before = self._read(rows.first_word, rows)  # [B*N*R, W]
+        fresh = rows.inside.bitwise_and_(_zero_bytes(before))
+        # A fresh cell gets +1 from each disc that claims it, so afterwards it holds k. Whole
+        # words are added: a fresh byte starts at 0 and ends at k <= 254, so nothing carries.
+        words = self.cells.view(torch.int64)
+        words.scatter_add_(1, rows.words, fresh.view(b, -1))
+        fresh_count = _count_bytes(fresh.view(b, n, -1))
+        surplus = self._shared_surplus(rows, before, fresh)  # overwrites before
+        new_cells = fresh_count - surplus
+        self.covered_cells += new_cells.sum(1).round().to(torch.int64)
+        seen_cells = rows.inside_count - fresh_count
+        area = self.cell_area
+        return (new_cells * area).to(centers.dtype), (seen_cells * area).to(centers.dtype)
 
     def seen_area(self, centers: torch.Tensor, active: torch.Tensor, radius: float) -> torch.Tensor:
         """Area of each disc [B, N] already covered, without covering anything."""
         b, n = centers.shape[:2]
-        flat, inside = self._disc_cells(centers, active, radius)
-        before = self.cells.gather(1, flat)
-        seen = inside & (before > 0) & (before != _PADDING)
-        return _count(seen.view(b, n, -1)).to(centers.dtype) * self.cell_area
+        rows = self._disc_rows(centers, active, radius)
+        fresh = rows.inside & _zero_bytes(self._read(rows.first_word, rows))
+        seen_cells = rows.inside_count - _count_bytes(fresh.view(b, n, -1))
+        return (seen_cells * self.cell_area).to(centers.dtype)
 
     # ------------------------------------------------------------------ internals
-    def _stencil(self, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
-        """The cells a disc centered anywhere in cell (0, 0) can reach.
+    def _window(self, radius: float) -> tuple[int, int]:
+        """Rows R a disc of this radius may cross, and words W read in each of them."""
+        rx, ry = radius / self.cell_width, radius / self.cell_height
+        rows = math.floor(2 * ry) + 4  # from one row below the first to one past the last
+        # A run lies within ceil(rx) + 1 cells of the center's column, and the window starts
+        # at a word boundary up to 7 cells before the leftmost of them.
+        words = -(-(2 * math.ceil(rx) + 3 + _WORD - 1) // _WORD)
+        return rows, words
 
-        Returns their flat offsets [W] and the terms [4, W] of the inside test, written so
-        that one matrix product gives |cell center - disc center|^2 - r^2 for every pair.
+    def _layout(self, radius: float) -> _Layout:
+        """The constants of stamping discs of one radius (made once per radius)."""
+        if radius not in self._layouts:
+            n_rows, width = self._window(radius)
+            row_words = torch.arange(n_rows) * (self.row_stride // _WORD)
+            span = width * _WORD
+            column = torch.arange(span)
+            lo = torch.arange(span + 1).repeat_interleave(span + 1)[:, None]
+            hi = torch.arange(-1, span).repeat(span + 1)[:, None]
+            runs = ((column >= lo) & (column <= hi)).to(torch.uint8).view(torch.int64)
+            self._layouts[radius] = _Layout(
+                rows=torch.arange(n_rows, device=self.device),
+                row_words=row_words.to(self.device),
+                window_words=(row_words[:, None] + torch.arange(width)).view(-1).to(self.device),
+                runs=runs.to(self.device),
+                span=span,
+                reach=math.ceil(radius / self.cell_width) + 1,
+            )
+        return self._layouts[radius]
+
+    def _read(self, first_word: torch.Tensor, rows: _DiscRows) -> torch.Tensor:
+        """A copy of the W words of the windows starting at ``first_word`` [M], [M, W] int64."""
+        flat = self.cells.view(torch.int64).view(-1)
+        width = rows.inside.shape[-1]
+        windows = flat.as_strided((flat.numel() - width + 1, width), (1, 1))
+        return windows.index_select(0, first_word)
+
+    def _shared_surplus(self, rows: _DiscRows, before: torch.Tensor, fresh: torch.Tensor):
+        """Per disc [B, N]: the cells it counted as fresh beyond its 1/k shares, sum of 1 - 1/k.
+
+        Called right after the fresh cells were added in, when a cell holds its old value plus
+        this call's claims. Only discs with a cell claimed twice or more have a surplus. On the
+        CPU they are picked out first (they are few: the bodies repel); on a GPU that would be
+        a host sync, so every disc is computed.
         """
-        key = float(radius)
-        if key not in self._stencils:
-            if not (0 < key <= self.max_radius):
-                raise ValueError(
-                    f"radius must be in (0, max_radius={self.max_radius}], got {radius!r}"
-                )
-            rx, ry = key / self.cell_width, key / self.cell_height
-            kx, ky = math.ceil(rx) + 1, math.ceil(ry) + 1
-            dy, dx = torch.meshgrid(
-                torch.arange(-ky, ky + 1), torch.arange(-kx, kx + 1), indexing="ij"
-            )
-            # Nearest point of the center's cell [0, 1]^2 to the offset cell's center.
-            gap_x = ((dx + 0.5).clamp(0, 1) - (dx + 0.5)) / rx
-            gap_y = ((dy + 0.5).clamp(0, 1) - (dy + 0.5)) / ry
-            reach = gap_x**2 + gap_y**2 <= 1.0
-            dx, dy = dx[reach], dy[reach]
-            ax = (dx.double() + 0.5) * self.cell_width  # cell centers, from the cell's corner
-            ay = (dy.double() + 0.5) * self.cell_height
-            terms = torch.stack([-2 * ax, -2 * ay, torch.ones_like(ax), ax * ax + ay * ay])
-            self._stencils[key] = (
-                (dy * self._side + dx).to(self.device),
-                terms.to(self.device, torch.float32),
-            )
-        return self._stencils[key]
+        b, n = rows.inside_count.shape
+        # This call's claims, byte by byte: no byte borrows, none being below its old value.
+        claims = self._read(rows.first_word, rows).sub_(before).view(b * n, -1)
+        fresh = fresh.view(b * n, -1)
+        if self.device.type == "cpu":
+            which = torch.bitwise_and(claims, _SHARED, out=before.view_as(claims))
+            which = which.any(-1).nonzero().squeeze(1)
+            surplus = torch.zeros(b * n, dtype=torch.float64)
+            if which.numel() == 0:
+                return surplus.view(b, n)
+            fresh, claims = fresh[which], claims[which]
+        k = claims.view(torch.uint8).to(torch.float64).clamp_(min=1.0)
+        per_disc = (fresh.view(torch.uint8).to(torch.float64) * (1.0 - 1.0 / k)).sum(-1)
+        if self.device.type != "cpu":
+            return per_disc.view(b, n)
+        return surplus.index_copy_(0, which, per_disc).view(b, n)
 
-    def _disc_cells(
-        self, centers: torch.Tensor, active: torch.Tensor, radius: float
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Flat cell indices [B, N*W] around each disc and whether the cell's center is inside."""
+    def _disc_rows(self, centers: torch.Tensor, active: torch.Tensor, radius: float) -> _DiscRows:
+        """Each disc's rows: the run of cells whose center is inside, and the words to touch.
+
+        The inside test is ``(x_c - x)^2 + (y_c - y)^2 <= r^2`` in float64. A run's ends come
+        from the circle's equation, moved outward by a hair, then in by one cell where the
+        test says the end cell is outside.
+        """
         if centers.dim() != 3 or centers.shape[-1] != 2:
             raise ValueError(f"centers must have shape [B, N, 2], got {tuple(centers.shape)}")
-        offsets, terms = self._stencil(radius)
+        if active.shape != centers.shape[:2]:
+            raise ValueError(
+                f"active must have shape {tuple(centers.shape[:2])}, got {tuple(active.shape)}"
+            )
+        if not (0 < radius <= self.max_radius):
+            raise ValueError(f"radius must be in (0, max_radius={self.max_radius}], got {radius!r}")
         b, n = centers.shape[:2]
-        g = self.resolution
-        ux = (centers[..., 0] - self.box[0]) / self.cell_width  # position in cell units
-        uy = (centers[..., 1] - self.box[1]) / self.cell_height
-        col = ux.floor().clamp(-1, g)  # clamped so a stray center can never index out of bounds
-        row = uy.floor().clamp(-1, g)
-        px = ((ux - col) * self.cell_width).to(torch.float32)  # offset within its cell
-        py = ((uy - row) * self.cell_height).to(torch.float32)
-        far = torch.where(active, 0.0, 1e30)  # an inactive disc is outside every cell
-        features = torch.stack(
-            [px, py, px * px + py * py - radius * radius + far, torch.ones_like(px)], -1
+        g, pad, (xmin, ymin, _, _) = self.resolution, self.pad_rows, self.box
+        cw, ch, r2 = self.cell_width, self.cell_height, radius * radius
+        layout = self._layout(radius)
+        xy = centers.to(torch.float64)
+        x, y = xy[..., 0:1], xy[..., 1:2]  # [B, N, 1]
+
+        # The first of the disc's R rows, counted from the top padding row. An inactive disc
+        # takes R rows of the bottom padding, a stray one rows of padding or none of its own.
+        first = y.mul(1.0 / ch).add_(pad - 1.5 - (ymin + radius) / ch).ceil_().clamp_(0, g + pad)
+        first = first.masked_fill_(~active[..., None], g + pad).long()
+        row = first + layout.rows  # [B, N, R]
+        dy2 = torch.take(self._row_y, row).sub_(y).square_()
+        half = torch.rsub(dy2, r2).clamp_(min=0.0).sqrt_().mul_(1.0 / cw)  # in cells
+
+        # Both ends at once, the right one negated so that one ceil serves both:
+        # ends[0] = lo, -ends[1] = hi. Outward by a hair, then in by one cell where the end
+        # cell fails the inside test.
+        column = x.mul(1.0 / cw).sub_(xmin / cw + 0.5)  # the center, in cell-center units
+        ends = torch.sub((column * self._signs).sub_(_HAIR), half).ceil_()  # [2, B, N, R]
+        col = ends * self._signs
+        gap = col.add_(0.5).mul_(cw).add_(xmin).sub_(x).square_().add_(dy2).sub_(r2)
+        ends += torch.heaviside(gap, self._zero)
+        lo, hi = ends[0].clamp_(min=0.0), ends[1].neg().clamp_(max=g - 1.0)
+        inside_count = (hi - lo).add_(1.0).clamp_(min=0.0).sum(-1)  # [B, N]
+
+        # Each disc's window starts at the word holding its leftmost possible cell.
+        span = layout.span
+        start = (column + 0.5).floor_().clamp_(0, g - 1).sub_(layout.reach).clamp_(min=0.0)
+        start = start.div_(_WORD).floor_()  # in words, [B, N, 1]
+        lo_in = lo.sub_(start * _WORD).clamp_(0, span)
+        hi_in = hi.sub_(start * _WORD).clamp_(-1, span - 1)  # lo_in > hi_in: no run
+        mask_index = lo_in.mul_(span + 1).add_(hi_in).add_(1.0).long().view(-1)
+        inside = layout.runs.index_select(0, mask_index)
+
+        disc_word = first * (self.row_stride // _WORD) + start.long()  # [B, N, 1]
+        env_word = torch.arange(b, device=self.device).view(b, 1, 1) * self._words_per_env
+        return _DiscRows(
+            words=(disc_word + layout.window_words).view(b, -1),
+            first_word=((disc_word + env_word) + layout.row_words).view(-1),
+            inside=inside,
+            inside_count=inside_count,
         )
-        inside = (features.view(-1, 4) @ terms).view(b, -1) <= 0.0
-        base = (row.long() + self.pad) * self._side + col.long() + self.pad  # [B, N]
-        flat = (base[..., None] + offsets).view(b, -1)
-        return flat, inside
 
 
-def _count(mask: torch.Tensor) -> torch.Tensor:
-    """Number of True entries along the last dimension (summing bytes: no int64 copy)."""
-    return mask.view(torch.uint8).sum(-1, dtype=torch.int32)
+def _zero_bytes(words: torch.Tensor) -> torch.Tensor:
+    """Words with byte 1 where the byte of ``words`` is 0, else 0 (same shape, int64)."""
+    return torch.logical_not(words.view(torch.uint8)).view(torch.uint8).view(torch.int64)
+
+
+def _count_bytes(words: torch.Tensor) -> torch.Tensor:
+    """Bytes set to 1 in words [B, N, M] of 0/1 bytes, per [B, N], as float64.
+
+    The words are added as integers: each byte lane gathers at most M ones, so for M <= 127
+    no lane carries into the next (nor into the sign bit); the 8 lanes are added at the end.
+    """
+    if words.shape[-1] > 127:
+        return words.view(torch.uint8).sum(-1, dtype=torch.float64)
+    lanes = words.sum(-1, keepdim=True).view(torch.uint8)  # [B, N, 8]
+    return lanes.sum(-1, dtype=torch.float64)

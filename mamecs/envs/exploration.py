@@ -72,9 +72,9 @@ class ExplorationEnv(EnvBase):
         cfg, dev = self.config, self.device
         self._directions = torch.tensor(DISCRETE_DIRECTIONS, device=dev)
         self._arrival_points = torch.tensor(cfg.arrival_points(), device=dev)  # [4, 2]
-        offsets = torch.linspace(-cfg.patch_extent, cfg.patch_extent, cfg.patch_size, device=dev)
-        gy, gx = torch.meshgrid(offsets, offsets, indexing="ij")
-        self._patch_offsets = torch.stack([gx.flatten(), gy.flatten()], -1)  # [P*P, 2]
+        self._patch_offsets = torch.linspace(
+            -cfg.patch_extent, cfg.patch_extent, cfg.patch_size, device=dev
+        )  # along either axis of the egocentric patch
         self._slots = torch.arange(self.n_agents, device=dev)
         self._not_self = ~torch.eye(self.n_agents, dtype=torch.bool, device=dev)
 
@@ -441,8 +441,7 @@ class ExplorationEnv(EnvBase):
             self.obstacle_active[:, None, :].expand(b, n, -1),
             cfg.observed_obstacles,
         )
-        patch_points = self.pos[:, :, None] + self._patch_offsets  # [B, N, P*P, 2]
-        patch = self.raster.known_at(patch_points.reshape(b, -1, 2)).view(b, n, -1).float()
+        patch = self.raster.known_around(self.pos, self._patch_offsets).view(b, n, -1).float()
         obs = torch.cat([*own, trail, agents, obstacles, patch], -1)
         return obs * self.active[..., None]
 

@@ -412,10 +412,8 @@ class FrontierPolicy:
 
     # ------------------------------------------------------------------ helpers
     def _map_cells(self) -> torch.Tensor:
-        """The raster's map cells without the padding, [B, 1, G, G] (row = y, col = x)."""
-        raster = self.env.raster
-        b, p, g = raster.num_envs, raster.pad, raster.resolution
-        return raster.cells.view(b, raster._side, raster._side)[:, None, p : p + g, p : p + g]
+        """The raster's cells, [B, 1, G, G] (row = y, col = x)."""
+        return self.env.raster.map_cells()[:, None]
 
     def _nearest(
         self, points: torch.Tensor, valid: torch.Tensor

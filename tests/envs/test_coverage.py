@@ -72,6 +72,47 @@ def test_shared_new_cells_are_split_so_gains_sum_to_the_team_gain():
     assert torch.allclose(new.sum(1), raster.covered_area - step, rtol=1e-5, atol=1e-9)
 
 
+@given(st.integers(2, 5), st.floats(0.1, 0.9), st.floats(0.1, 0.9), st.floats(0.0, 0.07))
+def test_k_discs_claiming_a_cell_share_it_exactly(k, x, y, gap):
+    """k copies of a disc and a neighbour at ``gap``: copies split their cells k ways, the
+    cells also in the neighbour k + 1 ways, and the gains add up to the covered growth."""
+    raster = CoverageRaster(1, 64)
+    centers = torch.tensor([[[x, y]] * k + [[x + gap, y]]], dtype=torch.float64)
+    new, _ = raster.stamp(centers, torch.ones(1, k + 1, dtype=torch.bool), R)
+    own = brute_force_disc(raster, (x, y), R)
+    other = brute_force_disc(raster, (x + gap, y), R)
+    cell = raster.cell_area
+    expected = ((own & ~other).sum() / k + (own & other).sum() / (k + 1)).item() * cell
+    assert torch.allclose(new[0, :k], torch.full((k,), expected, dtype=torch.float64))
+    assert new.sum().item() == pytest.approx(raster.covered_area.item(), rel=1e-6)
+    assert raster.covered_cells.item() == (own | other).sum().item()
+
+
+def test_a_stray_disc_covers_only_map_cells_and_far_ones_nothing():
+    raster = CoverageRaster(1, 64)
+    far = torch.tensor([[[-3.0, 0.5], [0.5, 7.0], [1.02, 0.5]]])
+    new, seen = raster.stamp(far, torch.ones(1, 3, dtype=torch.bool), R)
+    edge = brute_force_disc(raster, (1.02, 0.5), R)
+    assert new[0, :2].tolist() == [0.0, 0.0] and seen.sum().item() == 0.0
+    assert torch.equal(raster.grid(0), edge) and edge.any()
+
+
+@given(st.floats(-0.1, 1.1), st.floats(-0.1, 1.1))
+def test_known_around_reads_the_cell_under_each_grid_point(x, y):
+    raster = CoverageRaster(1, 32)
+    raster.stamp(torch.tensor([[[0.4, 0.6], [0.7, 0.2]]]), torch.ones(1, 2, dtype=torch.bool), R)
+    offsets = torch.linspace(-0.2, 0.2, 9)
+    known = raster.known_around(torch.tensor([[[x, y]]]), offsets)[0, 0]
+    grid = raster.grid(0)
+    # The points in float32, as the raster sees them; a cell is 1/32 wide.
+    xs = ((torch.tensor(x, dtype=torch.float32) + offsets) * 32).floor().long().tolist()
+    ys = ((torch.tensor(y, dtype=torch.float32) + offsets) * 32).floor().long().tolist()
+    for i, row in enumerate(ys):
+        for j, col in enumerate(xs):
+            outside = not (0 <= col < 32 and 0 <= row < 32)
+            assert known[i, j].item() == (outside or grid[row, col].item())
+
+
 def test_inactive_discs_cover_nothing_and_gain_nothing():
     raster = CoverageRaster(1)
     centers = torch.tensor([[[0.3, 0.3], [0.7, 0.7]]])
