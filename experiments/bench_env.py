@@ -5,11 +5,16 @@
 
 What is timed, for every simulator alike: windows of ``--steps`` (default 60, one whole episode)
 env steps with uniformly random discrete actions, each window starting with the simulator's
-reset, which is timed too. Drawing the random actions is timed as well. Windows repeat until at
-least ``--min-seconds`` (default 1 s) have been timed, and at least one whole window; a short
-untimed warm-up (reset and 3 steps) comes first. No window runs past the 60-step episode, so no
-simulator needs an auto-reset. Time is ``time.perf_counter`` around each window (after a CUDA
-synchronize on a GPU).
+reset, which is timed too. Drawing the random actions is timed as well. A short untimed warm-up
+(reset and 3 steps) comes first. No window runs past the 60-step episode, so no simulator needs
+an auto-reset. Time is ``time.perf_counter`` around each window (after a CUDA synchronize on a
+GPU).
+
+The simulators compared with each other (ours and VMAS at one size; MPE2 and our adapter at one
+agent count) are timed together, in ``--rounds`` (default 3) alternating rounds of at least
+``--min-seconds`` (default 1 s) and one whole window each, and each reports its fastest window:
+on a machine whose speed drifts from second to second, as a shared VM's does, that keeps a slow
+spell from landing on one side of a ratio only.
 
 * ours: ``ExplorationEnv`` through TorchRL's public ``env.step(td)`` (spec and done-key handling
   and the default action validation included), explore4 preset for 4 agents, explore16 for 16.
@@ -89,28 +94,45 @@ class Row:
     note: str = ""
 
 
-def measure(
-    window: Window,
-    n_steps: int,
-    num_envs: int,
-    min_seconds: float,
-    setup: Callable[[], None] | None = None,
-) -> Timing:
-    """Times ``window(n_steps)`` until >= ``min_seconds`` in all; ``setup()`` runs untimed first."""
-    if setup is not None:
-        setup()
-    window(min(WARMUP_STEPS, n_steps))
-    steps = agent_steps = 0
-    seconds = 0.0
-    while steps == 0 or seconds < min_seconds:
-        if setup is not None:
-            setup()
-        start = time.perf_counter()
-        done, acted = window(n_steps)
-        seconds += time.perf_counter() - start
-        steps += done
-        agent_steps += acted
-    return Timing(steps, agent_steps, seconds, num_envs)
+@dataclass
+class Contender:
+    """One simulator set up for timing: ``window(n)`` runs n steps, ``setup()`` runs untimed
+    before each window."""
+
+    simulator: str
+    variant: str
+    n_agents: int
+    num_envs: int
+    n_steps: int
+    window: Window
+    setup: Callable[[], None] | None = None
+    note: str = ""
+
+
+def time_together(contenders: list[Contender], min_seconds: float, rounds: int) -> list[Row]:
+    """Times the contenders in alternating rounds; each Row holds its fastest window."""
+    for c in contenders:
+        if c.setup is not None:
+            c.setup()
+        c.window(min(WARMUP_STEPS, c.n_steps))
+    best: dict[int, Timing] = {}
+    for _ in range(rounds):
+        for k, c in enumerate(contenders):
+            spent = 0.0
+            while spent == 0.0 or spent < min_seconds / rounds:
+                if c.setup is not None:
+                    c.setup()
+                start = time.perf_counter()
+                steps, acted = c.window(c.n_steps)
+                seconds = time.perf_counter() - start
+                spent += seconds
+                timing = Timing(steps, acted, seconds, c.num_envs)
+                if k not in best or timing.env_steps_per_s > best[k].env_steps_per_s:
+                    best[k] = timing
+    return [
+        Row(c.simulator, c.variant, c.n_agents, c.num_envs, best[k], c.note)
+        for k, c in enumerate(contenders)
+    ]
 
 
 def sync(device: torch.device) -> None:
@@ -119,9 +141,7 @@ def sync(device: torch.device) -> None:
 
 
 # ---------------------------------------------------------------------- simulators
-def bench_ours(
-    n_agents: int, num_envs: int, device: torch.device, n_steps: int, min_seconds: float
-) -> list[Row]:
+def ours(n_agents: int, num_envs: int, device: torch.device, n_steps: int) -> list[Contender]:
     """ExplorationEnv: the whole-episode window, and for explore16 also steps after arrivals."""
     config = ExplorationConfig.explore4() if n_agents == 4 else ExplorationConfig.explore16()
     env = ExplorationEnv(config, num_envs=num_envs, device=device, seed=0)
@@ -143,15 +163,7 @@ def bench_ours(
         state["td"] = env.reset()
         return run(n)
 
-    rows = [
-        Row(
-            "ours",
-            "episode",
-            n_agents,
-            num_envs,
-            measure(episode, n_steps, num_envs, min_seconds),
-        )
-    ]
+    contenders = [Contender("ours", "episode", n_agents, num_envs, n_steps, episode)]
     waves = math.ceil((config.n_agents_max - config.n_agents_initial) / config.arrivals_per_wave)
     filled = waves * config.arrival_every  # the step of the last arrival wave (24 for explore16)
     if 0 < filled < EPISODE:
@@ -160,14 +172,17 @@ def bench_ours(
             state["td"] = env.reset()
             run(filled)
 
-        timing = measure(run, min(n_steps, EPISODE - filled), num_envs, min_seconds, fast_forward)
-        rows.append(Row("ours", f"after step {filled}", n_agents, num_envs, timing))
-    return rows
+        steps = min(n_steps, EPISODE - filled)
+        variant = f"after step {filled}"
+        contenders.append(
+            Contender("ours", variant, n_agents, num_envs, steps, run, setup=fast_forward)
+        )
+    return contenders
 
 
-def bench_vmas(
-    n_agents: int, num_envs: int, device: torch.device, n_steps: int, min_seconds: float
-) -> Row:
+def vmas_dispersion(
+    n_agents: int, num_envs: int, device: torch.device, n_steps: int
+) -> Contender | Row:
     """VMAS dispersion, batched, random discrete actions for each agent of the agent list."""
     try:
         import vmas
@@ -193,8 +208,7 @@ def bench_vmas(
         sync(device)
         return n, n * num_envs * n_agents  # every agent acts at every step
 
-    timing = measure(episode, n_steps, num_envs, min_seconds)
-    return Row("VMAS dispersion", "episode", n_agents, num_envs, timing)
+    return Contender("VMAS dispersion", "episode", n_agents, num_envs, n_steps, episode)
 
 
 def run_pettingzoo(env, n: int) -> tuple[int, int]:
@@ -217,7 +231,7 @@ def seed_pettingzoo(env) -> None:
         env.action_space(agent).seed(k)
 
 
-def bench_mpe2(n_agents: int, n_steps: int, min_seconds: float) -> Row:
+def mpe2_simple_spread(n_agents: int, n_steps: int) -> Contender | Row:
     """MPE2 simple_spread, one env (MPE2 is not batched)."""
     try:
         from mpe2 import simple_spread_v3
@@ -225,11 +239,18 @@ def bench_mpe2(n_agents: int, n_steps: int, min_seconds: float) -> Row:
         return Row("MPE2 simple_spread", "episode", n_agents, 1, None, f"skipped: {error}")
     env = simple_spread_v3.parallel_env(N=n_agents, max_cycles=EPISODE, continuous_actions=False)
     seed_pettingzoo(env)
-    timing = measure(lambda n: run_pettingzoo(env, n), n_steps, 1, min_seconds)
-    return Row("MPE2 simple_spread", "episode", n_agents, 1, timing, "single env")
+    return Contender(
+        "MPE2 simple_spread",
+        "episode",
+        n_agents,
+        1,
+        n_steps,
+        lambda n: run_pettingzoo(env, n),
+        note="single env",
+    )
 
 
-def bench_adapter(n_agents: int, n_steps: int, min_seconds: float) -> Row:
+def adapter(n_agents: int, n_steps: int) -> Contender | Row:
     """Our PettingZoo adapter, one env on the CPU."""
     try:
         from mamecs.envs.pettingzoo import ExplorationParallelEnv
@@ -238,8 +259,15 @@ def bench_adapter(n_agents: int, n_steps: int, min_seconds: float) -> Row:
     config = ExplorationConfig.explore4() if n_agents == 4 else ExplorationConfig.explore16()
     env = ExplorationParallelEnv(config, seed=0)
     seed_pettingzoo(env)
-    timing = measure(lambda n: run_pettingzoo(env, n), n_steps, 1, min_seconds)
-    return Row("ours PettingZoo", "episode", n_agents, 1, timing, "single env, CPU")
+    return Contender(
+        "ours PettingZoo",
+        "episode",
+        n_agents,
+        1,
+        n_steps,
+        lambda n: run_pettingzoo(env, n),
+        note="single env, CPU",
+    )
 
 
 # ---------------------------------------------------------------------- report
@@ -262,10 +290,10 @@ def speed(t: Timing | None, agents: bool = False) -> str:
 
 
 def print_all(rows: list[Row]) -> None:
-    print("\n## Every measurement (windows start with a timed reset unless the variant says not)")
+    print("\n## Fastest windows (each starts with a timed reset unless the variant says not)")
     print(
         "| simulator | variant | agent slots | mean active | num_envs | env-steps/s "
-        "| agent-steps/s | timed steps | timed s | note |"
+        "| agent-steps/s | window steps | window s | note |"
     )
     print("|---" * 10 + "|")
     for r in rows:
@@ -337,7 +365,10 @@ def main() -> None:
         "--steps", type=int, default=None, help=f"env steps per timed window, 1-{EPISODE}"
     )
     parser.add_argument("--device", default="cpu", help="device of ours and VMAS (cpu, cuda)")
-    parser.add_argument("--min-seconds", type=float, default=None, help="timed per configuration")
+    parser.add_argument(
+        "--min-seconds", type=float, default=None, help="timed per simulator and configuration"
+    )
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of timing")
     parser.add_argument("--num-envs", type=int, nargs="+", default=None, help="batch sizes")
     args = parser.parse_args()
     n_steps = args.steps or (10 if args.quick else EPISODE)
@@ -350,22 +381,35 @@ def main() -> None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     torch.set_num_threads(cores)
     print(machine_line(device, cores))
-    print(f"windows of {n_steps} steps (reset included), >= {min_seconds} s per configuration")
+    print(
+        f"windows of {n_steps} steps (reset included); each simulator's fastest window of "
+        f"{args.rounds} alternating rounds, >= {min_seconds} s in all per configuration"
+    )
 
     def progress(text: str) -> None:
         print(f"... {text}", file=sys.stderr, flush=True)
 
+    def timed(contenders: list[Contender | Row]) -> list[Row]:
+        ready = [c for c in contenders if isinstance(c, Contender)]
+        rows = iter(time_together(ready, min_seconds, args.rounds))
+        return [next(rows) if isinstance(c, Contender) else c for c in contenders]
+
     ours_rows, vmas_rows, mpe2_rows, adapter_rows = [], [], [], []
     for n_agents in AGENTS:
         for num_envs in sizes:
-            progress(f"ours, {n_agents} agents, {num_envs} envs")
-            ours_rows += bench_ours(n_agents, num_envs, device, n_steps, min_seconds)
-            progress(f"VMAS, {n_agents} agents, {num_envs} envs")
-            vmas_rows.append(bench_vmas(n_agents, num_envs, device, n_steps, min_seconds))
-        progress(f"MPE2, {n_agents} agents")
-        mpe2_rows.append(bench_mpe2(n_agents, n_steps, min_seconds))
-        progress(f"adapter, {n_agents} agents")
-        adapter_rows.append(bench_adapter(n_agents, n_steps, min_seconds))
+            progress(f"ours and VMAS, {n_agents} agents, {num_envs} envs")
+            *mine, theirs = timed(
+                [
+                    *ours(n_agents, num_envs, device, n_steps),
+                    vmas_dispersion(n_agents, num_envs, device, n_steps),
+                ]
+            )
+            ours_rows += mine
+            vmas_rows.append(theirs)
+        progress(f"MPE2 and adapter, {n_agents} agents")
+        theirs, mine = timed([mpe2_simple_spread(n_agents, n_steps), adapter(n_agents, n_steps)])
+        mpe2_rows.append(theirs)
+        adapter_rows.append(mine)
 
     print_all(ours_rows + vmas_rows + mpe2_rows + adapter_rows)
     vmas = {(r.n_agents, r.num_envs): r.timing for r in vmas_rows}

@@ -156,7 +156,9 @@ class ExplorationParallelEnv(ParallelEnv[str, np.ndarray, Any]):
             )
         td = self._td
         td.set(("agents", "action"), self._action_tensor(actions))
-        nxt = self._env.step(td)["next"]
+        # The core's own step, without EnvBase.step's generic wrapping: this adapter reads
+        # the output directly, and the wrapping costs ~10% of a one-env step.
+        nxt = self._env._step(td)
         self._td = nxt
 
         obs, mask, ids = self._read_agents(nxt)
