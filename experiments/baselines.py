@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from mamecs.allocator import tune_malloc
 from mamecs.envs.config import ExplorationConfig
 from mamecs.envs.exploration import ExplorationEnv
 from mamecs.envs.heuristics import METRICS, FrontierPolicy, RandomPolicy, run_episodes
@@ -117,6 +118,7 @@ def run_pair(preset: str, policy_name: str, args: argparse.Namespace, progress) 
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
+    tune_malloc()
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     pairs = [(preset, policy) for preset in PRESETS for policy in POLICIES]

@@ -53,6 +53,7 @@ import numpy as np
 import torch
 from machine import cpu_model, version
 
+from mamecs.allocator import tune_malloc
 from mamecs.envs.config import ExplorationConfig
 from mamecs.envs.exploration import ExplorationEnv
 
@@ -371,6 +372,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of timing")
     parser.add_argument("--num-envs", type=int, nargs="+", default=None, help="batch sizes")
     args = parser.parse_args()
+    tune_malloc()  # process-wide: every contender gets it alike
     n_steps = args.steps or (10 if args.quick else EPISODE)
     if not 1 <= n_steps <= EPISODE:
         parser.error(f"--steps must be in [1, {EPISODE}], got {n_steps}")

@@ -21,6 +21,7 @@ import torch
 from shapely.geometry import Point
 from shapely.geometry import box as shapely_box
 
+from mamecs.allocator import tune_malloc
 from mamecs.envs.coverage import DEFAULT_RESOLUTION, CoverageRaster
 from mamecs.envs.geometry import union_area, union_area_simpson
 from mamecs.envs.kdtree import KDTree2D
@@ -155,6 +156,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, one repeat")
     args = parser.parse_args()
+    tune_malloc()
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"torch {torch.__version__} with {torch.get_num_threads()} threads, "

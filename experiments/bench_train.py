@@ -29,6 +29,7 @@ from machine import cpu_model, version
 from tensordict import TensorDict
 from torchrl.objectives import SoftUpdate
 
+from mamecs.allocator import tune_malloc
 from mamecs.envs import ExplorationConfig
 from mamecs.losses import MAMECSLoss
 from mamecs.modules import AttentionCritic, LoopedAttentionCritic, make_policy_network
@@ -149,6 +150,7 @@ def main() -> None:
     )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args()
+    tune_malloc()  # process-wide: every contender gets it alike
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     batch = args.batch or (64 if args.quick else 1024)

@@ -16,6 +16,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from mamecs.allocator import tune_malloc
 from mamecs.envs import ExplorationConfig, ExplorationEnv
 from mamecs.envs.heuristics import run_episodes
 
@@ -77,6 +78,7 @@ def evaluate_checkpoint(
 @hydra.main(config_path=CONF_DIR, config_name="eval", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     args = OmegaConf.to_object(cfg)
+    tune_malloc()
     summary = evaluate_checkpoint(
         args.checkpoint, args.episodes, seed=args.seed, num_envs=args.num_envs, device=args.device
     )

@@ -22,6 +22,7 @@ from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.objectives import SoftUpdate
 from tqdm.auto import tqdm
 
+from mamecs.allocator import tune_malloc
 from mamecs.builders import build_learner, build_training_env
 from mamecs.checkpoint import check_compatible, load_checkpoint, save_checkpoint
 from mamecs.configs import TrainConfig, register_configs
@@ -274,6 +275,7 @@ def main(cfg: DictConfig) -> float:
     from hydra.core.hydra_config import HydraConfig
 
     config = to_train_config(cfg)
+    tune_malloc()
     metrics = train(config, HydraConfig.get().runtime.output_dir)
     # Hydra sweepers (e.g. Optuna) read the returned value.
     return float(metrics.get("exploration_rate", math.nan))

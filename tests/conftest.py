@@ -4,6 +4,8 @@ import pytest
 import torch
 from hypothesis import HealthCheck, settings
 
+from mamecs.allocator import tune_malloc
+
 # CI runs on 2 cores: keep property tests bounded, free of wall-clock deadlines and
 # derandomized (the same examples every run); HYPOTHESIS_PROFILE=dev searches wider.
 settings.register_profile(
@@ -16,6 +18,7 @@ settings.register_profile(
 settings.register_profile("dev", max_examples=200, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+tune_malloc()
 
 
 @pytest.fixture
