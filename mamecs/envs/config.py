@@ -195,6 +195,12 @@ class ExplorationConfig:
         need(self.overlap_with in OVERLAP_MODES, "overlap_with", f"must be one of {OVERLAP_MODES}")
         need(0.0 <= self.progress <= 1.0, "progress", "must be in [0, 1]")
         need(self.patch_size % 2 == 1, "patch_size", "must be odd, so the agent is its center")
+        disc_cells = max(self.exploration_radius, self.obstacle_radius) / self.map_size
+        need(
+            math.ceil(disc_cells * self.raster_resolution) <= 119,
+            "raster_resolution",
+            "must keep a disc's radius within 119 raster cells (the raster's row window)",
+        )
         need(
             len(self.obstacle_schedule) > 0
             and all(

@@ -27,6 +27,7 @@ DEFAULT_RESOLUTION = 256
 _WORD = 8  # cells per int64 word
 _MAX_CLAIMS = 254  # discs that may claim one cell in one stamp: a cell holds its claims, < 255
 _SHARED = -0x0101010101010102  # 0xFEFE...FE as int64: the bits of a byte counting 2 or more
+_MAX_WINDOW_WORDS = 31  # 248 cells; keeps the run-mask table (8W + 1)^2 x W words small
 _HAIR = 1e-6  # in cells: moves a run's computed ends outward, past any float64 rounding
 
 
@@ -50,6 +51,7 @@ class _DiscRows:
     first_word: torch.Tensor  # [B*N*R] int64, each window's first word in the flattened cells
     inside: torch.Tensor  # [B*N*R, W] int64, bytes 0/1: which cells of the window are inside
     inside_count: torch.Tensor  # [B, N] float64, cells inside each disc
+    n_rows: int  # R
 
 
 class CoverageRaster:
@@ -90,6 +92,12 @@ class CoverageRaster:
         self.cell_area = self.cell_width * self.cell_height
         self.map_area = (xmax - xmin) * (ymax - ymin)
         self.pad_rows, window_words = self._window(self.max_radius)
+        if window_words > _MAX_WINDOW_WORDS:
+            raise ValueError(
+                f"max_radius={max_radius} spans {2 * max_radius / self.cell_width:.0f} cells of "
+                f"a {g}-cell row, more than a disc row's window holds "
+                f"({_MAX_WINDOW_WORDS * _WORD - 2 * _WORD - 2}): lower the resolution"
+            )
         self.row_stride = -(-g // _WORD) * _WORD
         self._words_per_env = (g + 2 * self.pad_rows) * self.row_stride // _WORD + window_words
         self.cells = torch.zeros(
@@ -177,7 +185,7 @@ class CoverageRaster:
         # words are added: a fresh byte starts at 0 and ends at k <= 254, so nothing carries.
         words = self.cells.view(torch.int64)
         words.scatter_add_(1, rows.words, fresh.view(b, -1))
-        fresh_count = _count_bytes(fresh.view(b, n, -1))
+        fresh_count = _count_bytes(fresh.view(b, n, -1), rows.n_rows)
         surplus = self._shared_surplus(rows, before, fresh)  # overwrites before
         new_cells = fresh_count - surplus
         self.covered_cells += new_cells.sum(1).round().to(torch.int64)
@@ -190,7 +198,7 @@ class CoverageRaster:
         b, n = centers.shape[:2]
         rows = self._disc_rows(centers, active, radius)
         fresh = rows.inside & _zero_bytes(self._read(rows.first_word, rows))
-        seen_cells = rows.inside_count - _count_bytes(fresh.view(b, n, -1))
+        seen_cells = rows.inside_count - _count_bytes(fresh.view(b, n, -1), rows.n_rows)
         return (seen_cells * self.cell_area).to(centers.dtype)
 
     # ------------------------------------------------------------------ internals
@@ -312,6 +320,7 @@ class CoverageRaster:
             first_word=((disc_word + env_word) + layout.row_words).view(-1),
             inside=inside,
             inside_count=inside_count,
+            n_rows=layout.rows.numel(),
         )
 
 
@@ -320,13 +329,15 @@ def _zero_bytes(words: torch.Tensor) -> torch.Tensor:
     return torch.logical_not(words.view(torch.uint8)).view(torch.uint8).view(torch.int64)
 
 
-def _count_bytes(words: torch.Tensor) -> torch.Tensor:
-    """Bytes set to 1 in words [B, N, M] of 0/1 bytes, per [B, N], as float64.
+def _count_bytes(words: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """Bytes set to 1 in words [B, N, R*W] of 0/1 bytes, per [B, N], as float64.
 
-    The words are added as integers: each byte lane gathers at most M ones, so for M <= 127
-    no lane carries into the next (nor into the sign bit); the 8 lanes are added at the end.
+    The words are added as integers: a byte lane that gathers at most 127 ones carries into
+    neither the next lane nor the sign bit, so whole discs are summed at once when R*W <= 127
+    and row by row (W <= 31 always) otherwise; the 8 lanes are added at the end.
     """
-    if words.shape[-1] > 127:
-        return words.view(torch.uint8).sum(-1, dtype=torch.float64)
-    lanes = words.sum(-1, keepdim=True).view(torch.uint8)  # [B, N, 8]
-    return lanes.sum(-1, dtype=torch.float64)
+    b, n, per_disc = words.shape
+    if per_disc > 127:
+        words = words.view(b, n, n_rows, per_disc // n_rows)
+    lanes = words.sum(-1, keepdim=True).view(torch.uint8)  # [B, N, (R,) 8]
+    return lanes.view(b, n, -1).sum(-1, dtype=torch.float64)

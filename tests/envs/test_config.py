@@ -30,6 +30,7 @@ def test_defaults_follow_the_spec():
         ("obstacle_schedule", ((0, 1),)),
         ("max_steps", 0),
         ("coverage_r2", 1.0),
+        ("raster_resolution", 4000),
     ],
 )
 def test_invalid_values_name_the_key(key, value):

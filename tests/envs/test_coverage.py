@@ -178,6 +178,8 @@ def test_bad_input():
         CoverageRaster(1, 1)
     with pytest.raises(ValueError, match="box"):
         CoverageRaster(1, box=(0, 0, 0, 1))
+    with pytest.raises(ValueError, match="max_radius=0.5 spans"):
+        CoverageRaster(1, 1024, max_radius=0.5)
     raster = CoverageRaster(1, max_radius=0.05)
     active = torch.ones(1, 1, dtype=torch.bool)
     with pytest.raises(ValueError, match="radius"):
