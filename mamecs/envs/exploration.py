@@ -194,8 +194,18 @@ class ExplorationEnv(EnvBase):
 
     # ------------------------------------------------------------------ step
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._output(*self._advance(tensordict.get(("agents", "action"), None)))
+
+    def _advance(
+        self, action: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Advances every env one step; returns what ``_output`` needs beyond the state:
+        departed [B, N, 1], the team's new area [B], info gain [B, N] and reward [B, N].
+
+        Split from ``_step`` so that the PettingZoo adapter can read the state directly
+        instead of through the output tensordict.
+        """
         cfg = self.config
-        action = tensordict.get(("agents", "action"), None)
         if cfg.validate_actions:
             self._check_action(action)
         active, previous = self.active, self.pos
@@ -234,7 +244,7 @@ class ExplorationEnv(EnvBase):
         if self._any_env_at(cfg.arrival_every):
             self._arrive(ongoing & (self.step_count % cfg.arrival_every == 0), departed)
         self._record_path(departed)
-        return self._output(departed[..., None], team_gain, info_gain, reward)
+        return departed[..., None], team_gain, info_gain, reward
 
     # ------------------------------------------------------------------ physics
     def _check_action(self, action: torch.Tensor) -> None:

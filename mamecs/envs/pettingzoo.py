@@ -33,7 +33,6 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
-from tensordict import TensorDictBase
 
 from mamecs.envs.config import ExplorationConfig
 from mamecs.envs.exploration import METRIC_KEYS, ExplorationEnv
@@ -101,7 +100,6 @@ class ExplorationParallelEnv(ParallelEnv[str, np.ndarray, Any]):
             -np.inf, np.inf, (self.n_slots * cfg.observation_dim,), np.float32
         )
 
-        self._td: TensorDictBase | None = None  # the core's current state, batch [1]
         self._slot_of: dict[str, int] = {}  # live agent -> its slot in the core
         self._obs = np.zeros((self.n_slots, cfg.observation_dim), np.float32)  # [N, D]
         self._episode_over = True
@@ -120,14 +118,13 @@ class ExplorationParallelEnv(ParallelEnv[str, np.ndarray, Any]):
         """Starts an episode; the same ``seed`` gives the same episode. ``options`` is unused."""
         if seed is not None:
             self._env.set_seed(int(seed))
-        td = self._env.reset()
-        self._td = td
+        self._env.reset()
         self._episode_over = False
-        obs, mask, ids = self._read_agents(td)
+        obs, mask, ids = self._read_agents()
         self._obs = obs
         self._slot_of = {agent_name(int(ids[s])): int(s) for s in np.flatnonzero(mask)}
         self.agents = sorted(self._slot_of, key=self._arrival_index)
-        metrics = self._metrics(td)
+        metrics = self._metrics(new_area=0.0)
         observations = {a: obs[s] for a, s in self._slot_of.items()}
         infos = {a: {"slot": s, **metrics} for a, s in self._slot_of.items()}
         return observations, infos
@@ -146,7 +143,7 @@ class ExplorationParallelEnv(ParallelEnv[str, np.ndarray, Any]):
         Returns (observations, rewards, terminations, truncations, infos), each keyed by the
         agents live before the step plus those that arrived during it.
         """
-        if self._td is None or self._episode_over:
+        if self._episode_over:
             raise RuntimeError("the episode is over (or never started): call reset() first")
         unknown = [a for a in actions if a not in self._slot_of]
         if unknown:
@@ -154,19 +151,15 @@ class ExplorationParallelEnv(ParallelEnv[str, np.ndarray, Any]):
                 f"actions given for agent(s) {unknown} that are not live; "
                 f"live agents: {self.agents}"
             )
-        td = self._td
-        td.set(("agents", "action"), self._action_tensor(actions))
-        # The core's own step, without EnvBase.step's generic wrapping: this adapter reads
-        # the output directly, and the wrapping costs ~10% of a one-env step.
-        nxt = self._env._step(td)
-        self._td = nxt
-
-        obs, mask, ids = self._read_agents(nxt)
-        agents_td = nxt.get("agents")
-        departed = agents_td.get("departed")[0, :, 0].cpu().numpy()  # [N]
-        reward = agents_td.get("reward")[0, :, 0].cpu().numpy()  # [N]
-        truncated = bool(nxt.get("truncated")[0, 0].item())
-        metrics = self._metrics(nxt)
+        # The core's state is read directly, without its output tensordict: that wrapping
+        # costs a good part of a one-env step.
+        core = self._env
+        departed, new_area, _, reward = core._advance(self._action_tensor(actions))
+        obs, mask, ids = self._read_agents()
+        departed = departed[0, :, 0].cpu().numpy()  # [N]
+        reward = reward[0].cpu().numpy()  # [N]
+        truncated = bool(core.step_count[0] >= self.config.max_steps)
+        metrics = self._metrics(new_area=new_area[0])
         zero_obs = np.zeros(self.config.observation_dim, np.float32)
 
         observations: dict[str, np.ndarray] = {}
@@ -238,20 +231,18 @@ class ExplorationParallelEnv(ParallelEnv[str, np.ndarray, Any]):
         """Sort key: PettingZoo's ``agents`` list in arrival order."""
         return int(name[len(AGENT_PREFIX) :])
 
-    @staticmethod
-    def _read_agents(td: TensorDictBase) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _read_agents(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The only env's observations [N, D] float32, mask [N] bool and ids [N] int64."""
-        agents_td = td.get("agents")
-        obs = agents_td.get("observation")[0].detach().to("cpu", torch.float32).numpy()
-        mask = agents_td.get("mask")[0].cpu().numpy()
-        ids = agents_td.get("id")[0].cpu().numpy()
-        return obs, mask, ids
+        core = self._env
+        obs = core._observe()[0].detach().to("cpu", torch.float32).numpy()
+        return obs, core.active[0].cpu().numpy(), core.agent_id[0].cpu().numpy()
 
-    @staticmethod
-    def _metrics(td: TensorDictBase) -> dict[str, float]:
+    def _metrics(self, new_area: float | torch.Tensor) -> dict[str, float]:
         """The episode metrics of the only env, as python floats (one transfer for all)."""
-        values = torch.stack([td.get(k)[0].float() for k in METRIC_KEYS]).tolist()
-        return dict(zip(METRIC_KEYS, values, strict=True))
+        core = self._env
+        values = [core.raster.exploration_rate[0], core.collisions[0], core.obstacle_collisions[0]]
+        values = torch.stack([torch.as_tensor(v, dtype=torch.float32) for v in values]).tolist()
+        return dict(zip(METRIC_KEYS, [*values, float(new_area)], strict=True))
 
     def _action_tensor(self, actions: dict[str, Any]) -> torch.Tensor:
         """The core's ("agents", "action"): [1, N] int64 or [1, N, 2] float32, 0 where not given.
