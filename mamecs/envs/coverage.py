@@ -179,7 +179,7 @@ class CoverageRaster:
         if n > _MAX_CLAIMS:
             raise ValueError(f"at most {_MAX_CLAIMS} discs per environment, got {n}")
         rows = self._disc_rows(centers, active, radius)
-        before = self._read(rows.first_word, rows)  # [B*N*R, W]
+        before = self._read(rows)  # [B*N*R, W]
         fresh = rows.inside.bitwise_and_(_zero_bytes(before))
         # A fresh cell gets +1 from each disc that claims it, so afterwards it holds k. Whole
         # words are added: a fresh byte starts at 0 and ends at k <= 254, so nothing carries.
@@ -197,7 +197,7 @@ class CoverageRaster:
         """Area of each disc [B, N] already covered, without covering anything."""
         b, n = centers.shape[:2]
         rows = self._disc_rows(centers, active, radius)
-        fresh = rows.inside & _zero_bytes(self._read(rows.first_word, rows))
+        fresh = rows.inside & _zero_bytes(self._read(rows))
         seen_cells = rows.inside_count - _count_bytes(fresh.view(b, n, -1), rows.n_rows)
         return (seen_cells * self.cell_area).to(centers.dtype)
 
@@ -231,14 +231,16 @@ class CoverageRaster:
             )
         return self._layouts[radius]
 
-    def _read(self, first_word: torch.Tensor, rows: _DiscRows) -> torch.Tensor:
-        """A copy of the W words of the windows starting at ``first_word`` [M], [M, W] int64."""
+    def _read(self, rows: _DiscRows) -> torch.Tensor:
+        """A copy of every disc row's window of W words, [B*N*R, W] int64."""
         flat = self.cells.view(torch.int64).view(-1)
         width = rows.inside.shape[-1]
         windows = flat.as_strided((flat.numel() - width + 1, width), (1, 1))
-        return windows.index_select(0, first_word)
+        return windows.index_select(0, rows.first_word)
 
-    def _shared_surplus(self, rows: _DiscRows, before: torch.Tensor, fresh: torch.Tensor):
+    def _shared_surplus(
+        self, rows: _DiscRows, before: torch.Tensor, fresh: torch.Tensor
+    ) -> torch.Tensor:
         """Per disc [B, N]: the cells it counted as fresh beyond its 1/k shares, sum of 1 - 1/k.
 
         Called right after the fresh cells were added in, when a cell holds its old value plus
@@ -248,7 +250,7 @@ class CoverageRaster:
         """
         b, n = rows.inside_count.shape
         # This call's claims, byte by byte: no byte borrows, none being below its old value.
-        claims = self._read(rows.first_word, rows).sub_(before).view(b * n, -1)
+        claims = self._read(rows).sub_(before).view(b * n, -1)
         fresh = fresh.view(b * n, -1)
         if self.device.type == "cpu":
             which = torch.bitwise_and(claims, _SHARED, out=before.view_as(claims))
