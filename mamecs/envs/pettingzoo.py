@@ -235,7 +235,8 @@ class ExplorationParallelEnv(ParallelEnv[str, np.ndarray, Any]):
         """The only env's observations [N, D] float32, mask [N] bool and ids [N] int64."""
         core = self._env
         obs = core._observe()[0].detach().to("cpu", torch.float32).numpy()
-        return obs, core.active[0].cpu().numpy(), core.agent_id[0].cpu().numpy()
+        # Copies: on the CPU .numpy() would share memory with the core's state.
+        return obs, core.active[0].cpu().numpy().copy(), core.agent_id[0].cpu().numpy().copy()
 
     def _metrics(self, new_area: float | torch.Tensor) -> dict[str, float]:
         """The episode metrics of the only env, as python floats (one transfer for all)."""
