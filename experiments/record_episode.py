@@ -3,10 +3,14 @@
     python experiments/record_episode.py                                  # explore16, random
     python experiments/record_episode.py --preset explore4 --policy frontier --seed 3
     python experiments/record_episode.py --output experiments/results/ep.gif --fps 8 --size 384
+    python experiments/record_episode.py --checkpoint runs/DATE/TIME/checkpoints/last.pt
 
 The episode runs on a single-environment ``ExplorationEnv`` from reset to ``max_steps`` (60),
 so the animation has ``max_steps + 1`` frames: the reset frame and one after every step.
-GIF is written by imageio's pillow plugin; MP4 needs the ``imageio-ffmpeg`` package.
+With ``--checkpoint`` the trained policy acts greedily, on the task it was trained on
+(``--preset`` and ``--policy`` are then ignored); the checkpoint is loaded with
+``weights_only=True``. GIF is written by imageio's pillow plugin; MP4 needs the
+``imageio-ffmpeg`` package.
 """
 
 from __future__ import annotations
@@ -19,6 +23,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mamecs.envs.config import ExplorationConfig
 from mamecs.envs.exploration import ExplorationEnv
@@ -38,22 +44,34 @@ def make_policy(env: ExplorationEnv, name: str, seed: int):
 
 
 def run_episode(
-    preset: str = "explore16", policy: str = "random", seed: int = 0, size: int = 512
+    preset: str = "explore16",
+    policy: str = "random",
+    seed: int = 0,
+    size: int = 512,
+    checkpoint: Path | None = None,
 ) -> list[np.ndarray]:
     """Every frame of one episode: the reset frame, then one after each step."""
-    if preset not in PRESETS:
-        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    if policy not in POLICIES:
-        raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
-    env = ExplorationEnv(PRESETS[preset](), num_envs=1, seed=seed)
-    act = make_policy(env, policy, seed)
+    if checkpoint is not None:
+        from mamecs.builders import learner_from_checkpoint
+
+        learner, config = learner_from_checkpoint(checkpoint)
+        env = ExplorationEnv(config, num_envs=1, seed=seed)
+        act = learner.actor
+    else:
+        if preset not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        if policy not in POLICIES:
+            raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
+        env = ExplorationEnv(PRESETS[preset](), num_envs=1, seed=seed)
+        act = make_policy(env, policy, seed)
     td = env.reset()
     frames = [render_state(env, 0, size)]
-    for _ in range(env.config.max_steps):
-        td = env.step(act(td)).get("next")
-        frames.append(render_state(env, 0, size))
-        if bool(td.get("done").any()):
-            break
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for _ in range(env.config.max_steps):
+            td = env.step(act(td)).get("next")
+            frames.append(render_state(env, 0, size))
+            if bool(td.get("done").any()):
+                break
     return frames
 
 
@@ -93,7 +111,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT, help="a .gif or .mp4 path")
     parser.add_argument("--fps", type=float, default=6.0)
     parser.add_argument("--size", type=int, default=512, help="frame side in pixels")
+    parser.add_argument(
+        "--checkpoint", type=Path, default=None, help="a training checkpoint: its greedy policy"
+    )
     args = parser.parse_args(argv)
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        parser.error(f"--checkpoint {args.checkpoint} is not a file")
     if args.output.suffix.lower() not in (".gif", ".mp4"):
         parser.error(f"--output must end in .gif or .mp4, got {args.output}")
     if args.fps <= 0:
@@ -109,7 +132,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
     if args.output.suffix.lower() == ".mp4":
         _require_ffmpeg(args.output)  # before the episode, not after a minute of rendering
     start = time.perf_counter()
-    frames = run_episode(args.preset, args.policy, args.seed, args.size)
+    frames = run_episode(args.preset, args.policy, args.seed, args.size, args.checkpoint)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     write_animation(frames, args.output, args.fps)
     elapsed = time.perf_counter() - start

@@ -1,4 +1,6 @@
+import importlib.util
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -28,3 +30,13 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def recorder():
+    """``experiments/record_episode.py`` as a module (experiments/ is not a package)."""
+    path = Path(__file__).resolve().parents[1] / "experiments" / "record_episode.py"
+    spec = importlib.util.spec_from_file_location("record_episode", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -8,6 +8,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf.errors import ConfigKeyError, ValidationError
+from PIL import Image
 
 from mamecs import train as train_module
 from mamecs.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -94,7 +95,7 @@ def test_checkpoints_load_safely_and_refuse_other_versions(tmp_path):
         load_checkpoint(tmp_path / "bad.pt")
 
 
-def test_train_resume_and_evaluate(tmp_path):
+def test_train_resume_evaluate_and_record(tmp_path, recorder):
     run = tmp_path / "run"
     train(tiny_config(), run)
     rows = read_metrics(run / "metrics.csv")
@@ -116,6 +117,13 @@ def test_train_resume_and_evaluate(tmp_path):
     )
     with pytest.raises(CheckpointError, match="critic"):
         train(other, tmp_path / "ignored")
+
+    gif = recorder.main(
+        ["--checkpoint", str(run / "checkpoints" / "last.pt"), "--size", "48", "--output",
+         str(tmp_path / "trained.gif")]
+    )  # fmt: skip
+    with Image.open(gif) as frames:
+        assert frames.n_frames == tiny_config().env.exploration_config().max_steps + 1
 
     summary = evaluate_checkpoint(run / "checkpoints" / "last.pt", episodes=6, num_envs=3)
     for key in ("exploration_rate", "collisions", "obstacle_collisions", "reward"):

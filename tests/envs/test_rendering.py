@@ -21,7 +21,6 @@ from mamecs.envs.rendering import (
 )
 
 PRESETS = {"explore4": ExplorationConfig.explore4, "explore16": ExplorationConfig.explore16}
-RECORDER = Path(__file__).resolve().parents[2] / "experiments" / "record_episode.py"
 EXPLORED = np.round(np.array(EXPLORED_RGB) * 255).astype(np.uint8)
 UNEXPLORED = np.round(np.array(UNEXPLORED_RGB) * 255).astype(np.uint8)
 
@@ -162,15 +161,7 @@ def test_trajectory_breaks_at_gaps_and_at_a_new_agent() -> None:
     assert starts == [0.10, 0.50, 0.90] and slots.tolist() == [0, 0, 0]
 
 
-def load_recorder():
-    spec = importlib.util.spec_from_file_location("record_episode", RECORDER)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_record_episode_writes_every_frame(tmp_path: Path) -> None:
-    recorder = load_recorder()
+def test_record_episode_writes_every_frame(tmp_path: Path, recorder) -> None:
     output = tmp_path / "nested" / "episode.gif"
     argv = ["--preset", "explore4", "--seed", "1", "--size", "96", "--fps", "10"]
     written = recorder.main([*argv, "--output", str(output)])
@@ -180,9 +171,8 @@ def test_record_episode_writes_every_frame(tmp_path: Path) -> None:
         assert gif.size == (96, 96)
 
 
-def test_record_episode_mp4_needs_ffmpeg(tmp_path: Path) -> None:
+def test_record_episode_mp4_needs_ffmpeg(tmp_path: Path, recorder) -> None:
     if importlib.util.find_spec("imageio_ffmpeg") is not None:
         pytest.skip("imageio-ffmpeg is installed: MP4 is supported")
-    recorder = load_recorder()
     with pytest.raises(RuntimeError, match=r"\.gif"):
         recorder.main(["--size", "32", "--output", str(tmp_path / "episode.mp4")])
