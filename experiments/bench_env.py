@@ -41,6 +41,7 @@ Every ratio is between numbers of this run. torch uses as many threads as there 
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import os
 import platform
@@ -226,10 +227,13 @@ def run_pettingzoo(env, n: int) -> tuple[int, int]:
     return steps, acted
 
 
-def seed_pettingzoo(env) -> None:
+def pettingzoo_contender(name: str, env, n_agents: int, n_steps: int, note: str) -> Contender:
+    """A one-env PettingZoo parallel env, seeded, stepped with actions from its spaces."""
     env.reset(seed=0)
     for k, agent in enumerate(env.possible_agents):
         env.action_space(agent).seed(k)
+    window = functools.partial(run_pettingzoo, env)
+    return Contender(name, "episode", n_agents, 1, n_steps, window, note=note)
 
 
 def mpe2_simple_spread(n_agents: int, n_steps: int) -> Contender | Row:
@@ -239,16 +243,7 @@ def mpe2_simple_spread(n_agents: int, n_steps: int) -> Contender | Row:
     except ImportError as error:
         return Row("MPE2 simple_spread", "episode", n_agents, 1, None, f"skipped: {error}")
     env = simple_spread_v3.parallel_env(N=n_agents, max_cycles=EPISODE, continuous_actions=False)
-    seed_pettingzoo(env)
-    return Contender(
-        "MPE2 simple_spread",
-        "episode",
-        n_agents,
-        1,
-        n_steps,
-        lambda n: run_pettingzoo(env, n),
-        note="single env",
-    )
+    return pettingzoo_contender("MPE2 simple_spread", env, n_agents, n_steps, "single env")
 
 
 def adapter(n_agents: int, n_steps: int) -> Contender | Row:
@@ -259,16 +254,7 @@ def adapter(n_agents: int, n_steps: int) -> Contender | Row:
         return Row("ours PettingZoo", "episode", n_agents, 1, None, f"skipped: {error}")
     config = ExplorationConfig.explore4() if n_agents == 4 else ExplorationConfig.explore16()
     env = ExplorationParallelEnv(config, seed=0)
-    seed_pettingzoo(env)
-    return Contender(
-        "ours PettingZoo",
-        "episode",
-        n_agents,
-        1,
-        n_steps,
-        lambda n: run_pettingzoo(env, n),
-        note="single env, CPU",
-    )
+    return pettingzoo_contender("ours PettingZoo", env, n_agents, n_steps, "single env, CPU")
 
 
 # ---------------------------------------------------------------------- report

@@ -11,6 +11,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from mamecs.envs.coverage import MAX_RADIUS_CELLS
+
 ACTION_TYPES = ("discrete", "continuous")
 OVERLAP_MODES = ("explored", "agents")
 # Discrete actions, as in MPE: stay, +x, -x, +y, -y.
@@ -197,9 +199,9 @@ class ExplorationConfig:
         need(self.patch_size % 2 == 1, "patch_size", "must be odd, so the agent is its center")
         disc_cells = max(self.exploration_radius, self.obstacle_radius) / self.map_size
         need(
-            math.ceil(disc_cells * self.raster_resolution) <= 119,
+            math.ceil(disc_cells * self.raster_resolution) <= MAX_RADIUS_CELLS,
             "raster_resolution",
-            "must keep a disc's radius within 119 raster cells (the raster's row window)",
+            f"must keep a disc's radius within {MAX_RADIUS_CELLS} raster cells (its row window)",
         )
         need(
             len(self.obstacle_schedule) > 0

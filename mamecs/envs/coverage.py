@@ -28,6 +28,8 @@ _WORD = 8  # cells per int64 word
 _MAX_CLAIMS = 254  # discs that may claim one cell in one stamp: a cell holds its claims, < 255
 _SHARED = -0x0101010101010102  # 0xFEFE...FE as int64: the bits of a byte counting 2 or more
 _MAX_WINDOW_WORDS = 31  # 248 cells; keeps the run-mask table (8W + 1)^2 x W words small
+# The largest disc radius, in cells, whose row window fits: 2 ceil(r) + 10 <= 8 * 31.
+MAX_RADIUS_CELLS = (_MAX_WINDOW_WORDS * _WORD - 10) // 2
 _HAIR = 1e-6  # in cells: moves a run's computed ends outward, past any float64 rounding
 
 
@@ -51,7 +53,6 @@ class _DiscRows:
     first_word: torch.Tensor  # [B*N*R] int64, each window's first word in the flattened cells
     inside: torch.Tensor  # [B*N*R, W] int64, bytes 0/1: which cells of the window are inside
     inside_count: torch.Tensor  # [B, N] float64, cells inside each disc
-    n_rows: int  # R
 
 
 class CoverageRaster:
@@ -91,13 +92,13 @@ class CoverageRaster:
         self.cell_height = (ymax - ymin) / g
         self.cell_area = self.cell_width * self.cell_height
         self.map_area = (xmax - xmin) * (ymax - ymin)
-        self.pad_rows, window_words = self._window(self.max_radius)
-        if window_words > _MAX_WINDOW_WORDS:
+        radius_cells = math.ceil(max(max_radius / self.cell_width, max_radius / self.cell_height))
+        if radius_cells > MAX_RADIUS_CELLS:
             raise ValueError(
-                f"max_radius={max_radius} spans {2 * max_radius / self.cell_width:.0f} cells of "
-                f"a {g}-cell row, more than a disc row's window holds "
-                f"({_MAX_WINDOW_WORDS * _WORD - 2 * _WORD - 2}): lower the resolution"
+                f"max_radius={max_radius} spans {radius_cells} cells of a {g}-cell grid, more "
+                f"than the {MAX_RADIUS_CELLS} a disc row's window holds: lower the resolution"
             )
+        self.pad_rows, window_words = self._window(self.max_radius)
         self.row_stride = -(-g // _WORD) * _WORD
         self._words_per_env = (g + 2 * self.pad_rows) * self.row_stride // _WORD + window_words
         self.cells = torch.zeros(
@@ -110,8 +111,11 @@ class CoverageRaster:
         centers = (torch.arange(g, dtype=torch.float64) + 0.5) * self.cell_height + ymin
         self._row_y = torch.cat([far, centers, far]).to(self.device)
         self._zero = torch.zeros((), dtype=torch.float64, device=self.device)
-        self._signs = torch.tensor([1.0, -1.0], dtype=torch.float64, device=self.device)
-        self._signs = self._signs.view(2, 1, 1, 1)
+        self._signs = torch.tensor([1.0, -1.0], dtype=torch.float64, device=self.device)[
+            :, None, None, None
+        ]
+        env = torch.arange(self.num_envs, device=self.device)
+        self._env_words = env[:, None, None] * self._words_per_env  # [B, 1, 1]
         self._layouts: dict[float, _Layout] = {}
 
     # ------------------------------------------------------------------ queries
@@ -185,7 +189,7 @@ class CoverageRaster:
         # words are added: a fresh byte starts at 0 and ends at k <= 254, so nothing carries.
         words = self.cells.view(torch.int64)
         words.scatter_add_(1, rows.words, fresh.view(b, -1))
-        fresh_count = _count_bytes(fresh.view(b, n, -1), rows.n_rows)
+        fresh_count = _count_bytes(fresh.view(b, n, -1, fresh.shape[-1]))
         surplus = self._shared_surplus(rows, before, fresh)  # overwrites before
         new_cells = fresh_count - surplus
         self.covered_cells += new_cells.sum(1).round().to(torch.int64)
@@ -198,7 +202,7 @@ class CoverageRaster:
         b, n = centers.shape[:2]
         rows = self._disc_rows(centers, active, radius)
         fresh = rows.inside & _zero_bytes(self._read(rows))
-        seen_cells = rows.inside_count - _count_bytes(fresh.view(b, n, -1), rows.n_rows)
+        seen_cells = rows.inside_count - _count_bytes(fresh.view(b, n, -1, fresh.shape[-1]))
         return (seen_cells * self.cell_area).to(centers.dtype)
 
     # ------------------------------------------------------------------ internals
@@ -316,13 +320,11 @@ class CoverageRaster:
         inside = layout.runs.index_select(0, mask_index)
 
         disc_word = first * (self.row_stride // _WORD) + start.long()  # [B, N, 1]
-        env_word = torch.arange(b, device=self.device).view(b, 1, 1) * self._words_per_env
         return _DiscRows(
             words=(disc_word + layout.window_words).view(b, -1),
-            first_word=((disc_word + env_word) + layout.row_words).view(-1),
+            first_word=((disc_word + self._env_words) + layout.row_words).view(-1),
             inside=inside,
             inside_count=inside_count,
-            n_rows=layout.rows.numel(),
         )
 
 
@@ -331,15 +333,15 @@ def _zero_bytes(words: torch.Tensor) -> torch.Tensor:
     return torch.logical_not(words.view(torch.uint8)).view(torch.uint8).view(torch.int64)
 
 
-def _count_bytes(words: torch.Tensor, n_rows: int) -> torch.Tensor:
-    """Bytes set to 1 in words [B, N, R*W] of 0/1 bytes, per [B, N], as float64.
+def _count_bytes(fresh: torch.Tensor) -> torch.Tensor:
+    """Bytes set to 1 in the window words [B, N, R, W] of 0/1 bytes, per [B, N], as float64.
 
     The words are added as integers: a byte lane that gathers at most 127 ones carries into
     neither the next lane nor the sign bit, so whole discs are summed at once when R*W <= 127
     and row by row (W <= 31 always) otherwise; the 8 lanes are added at the end.
     """
-    b, n, per_disc = words.shape
-    if per_disc > 127:
-        words = words.view(b, n, n_rows, per_disc // n_rows)
-    lanes = words.sum(-1, keepdim=True).view(torch.uint8)  # [B, N, (R,) 8]
+    b, n = fresh.shape[:2]
+    if fresh.shape[-2] * fresh.shape[-1] <= 127:
+        fresh = fresh.reshape(b, n, -1)
+    lanes = fresh.sum(-1, keepdim=True).view(torch.uint8)  # [B, N, (R,) 8]
     return lanes.view(b, n, -1).sum(-1, dtype=torch.float64)

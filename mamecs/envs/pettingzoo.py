@@ -241,8 +241,8 @@ class ExplorationParallelEnv(ParallelEnv[str, np.ndarray, Any]):
     def _metrics(self, new_area: float | torch.Tensor) -> dict[str, float]:
         """The episode metrics of the only env, as python floats (one transfer for all)."""
         core = self._env
-        values = [core.raster.exploration_rate[0], core.collisions[0], core.obstacle_collisions[0]]
-        values = torch.stack([torch.as_tensor(v, dtype=torch.float32) for v in values]).tolist()
+        values = [core.raster.exploration_rate, core.collisions, core.obstacle_collisions]
+        values = torch.stack([v[0].float() for v in values]).tolist()
         return dict(zip(METRIC_KEYS, [*values, float(new_area)], strict=True))
 
     def _action_tensor(self, actions: dict[str, Any]) -> torch.Tensor:

@@ -97,6 +97,15 @@ class AgentLinear(nn.Module):
         return f"{self.in_features}, {self.out_features}, n_agents={self.n_agents}"
 
 
+def check_heads(hidden_dim: int, n_heads: int) -> None:
+    """Each head takes an equal part of the encoding: ``n_heads`` must divide ``hidden_dim``."""
+    if n_heads < 1 or hidden_dim % n_heads != 0:
+        raise ValueError(
+            f"n_heads={n_heads} must be >= 1 and divide hidden_dim={hidden_dim}: "
+            "each head takes an equal part of the encoding"
+        )
+
+
 def attention_mask(mask: torch.Tensor) -> torch.Tensor:
     """Which j agent i attends to: the *other active* agents, ``[B, N, N]`` bool.
 
@@ -179,11 +188,7 @@ class AttentionCritic(nn.Module):
         attention_logit_reg: float = 0.0,
     ) -> None:
         super().__init__()
-        if n_heads < 1 or hidden_dim % n_heads != 0:
-            raise ValueError(
-                f"n_heads={n_heads} must be >= 1 and divide hidden_dim={hidden_dim}: "
-                "each head takes an equal part of the encoding"
-            )
+        check_heads(hidden_dim, n_heads)
         self.obs_dim, self.action_dim, self.n_agents = obs_dim, action_dim, n_agents
         self.hidden_dim, self.n_heads = hidden_dim, n_heads
         self.head_dim = hidden_dim // n_heads

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mamecs.modules.attention_critic import AgentLinear, scale_grad
+from mamecs.modules.attention_critic import AgentLinear, check_heads, scale_grad
 
 
 class LoopedAttentionCritic(nn.Module):
@@ -39,8 +39,7 @@ class LoopedAttentionCritic(nn.Module):
         attention_logit_reg: float = 0.0,
     ) -> None:
         super().__init__()
-        if n_heads < 1 or hidden_dim % n_heads != 0:
-            raise ValueError(f"n_heads={n_heads} must be >= 1 and divide hidden_dim={hidden_dim}")
+        check_heads(hidden_dim, n_heads)
         self.obs_dim, self.action_dim, self.n_agents = obs_dim, action_dim, n_agents
         self.hidden_dim, self.n_heads = hidden_dim, n_heads
         self.head_dim = hidden_dim // n_heads
