@@ -5,16 +5,20 @@
 
 One update is what the trainer does per replay batch: the loss forward (critic at (o, a), the
 target policy and target critic at o', the policy and the critic at o with sampled actions),
-the critic's backward and Adam step, the actor's backward and Adam step, and the soft update
-of the targets. Both critics have the same weights (``LoopedAttentionCritic`` loads the
-batched critic's ``state_dict``) and the same observation size as the exploration env; the
-batch is random, with each slot active with probability 0.75. The two variants are timed in
-alternating rounds and the best round of each is kept, so that a busy machine penalises both
-alike; the ratio is from this run.
+one backward of the summed losses, both gradient norms clipped, both Adam steps, and the soft
+update of the targets, with the trainer's defaults (``AlgorithmConfig``, ``CriticConfig``:
+hidden 128, 4 heads, MAAC's 1/N gradient scaling and attention-logit penalty). Both critics
+have the same weights (``LoopedAttentionCritic`` loads the batched critic's ``state_dict``)
+and the same observation size as the exploration env; the batch is random, with each slot
+active with probability 0.75. The critic's half of the update, MAAC's ``update_critic`` (the
+target policy and critic at o', the critic regression, its backward and Adam step), is timed
+on its own too: it is what the two critics do differently. The variants are timed in
+alternating rounds of 4 updates
+(one collected batch's worth) and the best round of each is kept, so that a machine whose
+speed drifts penalises both alike; the ratio is from this run.
 
-Torch runs on one thread unless ``--threads`` says otherwise: on a machine shared with other
-jobs, OpenMP's threads wait for each other at every op and a 2-thread run can be 10x slower
-than a 1-thread one, which would measure the neighbours, not the critic.
+``--threads 1 2`` runs the whole table once per torch thread count (default: torch's own,
+one per core).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from tensordict import TensorDict
 from torchrl.objectives import SoftUpdate
 
 from mamecs.allocator import tune_malloc
+from mamecs.configs import AlgorithmConfig, CriticConfig
 from mamecs.envs import ExplorationConfig
 from mamecs.losses import MAMECSLoss
 from mamecs.modules import AttentionCritic, LoopedAttentionCritic, make_policy_network
@@ -66,30 +71,49 @@ def replay_batch(batch: int, n_agents: int, obs_dim: int, device: torch.device) 
 
 
 class Trainer:
-    """One MAMECSLoss with its optimisers and target updater, stepping a fixed batch."""
+    """One MAMECSLoss with its optimisers and target updater, stepping a fixed batch the way
+    ``mamecs.train`` does: one backward of the summed losses, both gradient norms clipped,
+    both Adam steps, then the soft update of the targets."""
 
     def __init__(self, critic: torch.nn.Module, obs_dim: int, n_agents: int, device) -> None:
         torch.manual_seed(0)
+        algorithm = AlgorithmConfig()
         policy = make_policy_network(obs_dim, n_agents).to(device)
-        self.loss = MAMECSLoss(policy, critic.to(device))
-        self.updater = SoftUpdate(self.loss, tau=0.005)
+        self.loss = MAMECSLoss(
+            policy, critic.to(device), gamma=algorithm.gamma, alpha=algorithm.alpha
+        )
+        self.updater = SoftUpdate(self.loss, tau=algorithm.tau)
+        self.max_grad_norm = algorithm.max_grad_norm
 
         def trainable(params):
             return [p for p in params.values(True, True) if p.requires_grad]
 
-        self.critic_opt = torch.optim.Adam(trainable(self.loss.critic_network_params), lr=1e-3)
-        self.actor_opt = torch.optim.Adam(trainable(self.loss.actor_network_params), lr=1e-3)
+        self.critic_params = trainable(self.loss.critic_network_params)
+        self.actor_params = trainable(self.loss.actor_network_params)
+        self.critic_opt = torch.optim.Adam(self.critic_params, lr=algorithm.lr_critic)
+        self.actor_opt = torch.optim.Adam(self.actor_params, lr=algorithm.lr_actor)
 
     def update(self, batch: TensorDict) -> TensorDict:
         out = self.loss(batch)
         self.critic_opt.zero_grad(set_to_none=True)
-        out["loss_critic"].backward()
-        self.critic_opt.step()
         self.actor_opt.zero_grad(set_to_none=True)
-        out["loss_actor"].backward()
+        (out["loss_critic"] + out["loss_actor"]).backward()
+        torch.nn.utils.clip_grad_norm_(self.critic_params, self.max_grad_norm)
+        torch.nn.utils.clip_grad_norm_(self.actor_params, self.max_grad_norm)
+        self.critic_opt.step()
         self.actor_opt.step()
         self.updater.step()
         return out
+
+    def critic_update(self, batch: TensorDict) -> torch.Tensor:
+        """The critic's half alone, MAAC's ``update_critic``: the target policy and critic at
+        o', the critic at (o, a) with its logit penalty, backward, clipping, Adam."""
+        loss, _ = self.loss.critic_loss(batch)
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.critic_params, self.max_grad_norm)
+        self.critic_opt.step()
+        return loss
 
 
 def sync(device: torch.device) -> None:
@@ -97,20 +121,28 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def timed_round(trainer: Trainer, batch: TensorDict, updates: int, device) -> float:
-    """Seconds per update over ``updates`` updates."""
+def timed_round(update, batch: TensorDict, updates: int, device) -> float:
+    """Seconds per call of ``update(batch)`` over ``updates`` calls."""
     sync(device)
     start = time.perf_counter()
     for _ in range(updates):
-        trainer.update(batch)
+        update(batch)
     sync(device)
     return (time.perf_counter() - start) / updates
 
 
 def bench(n_agents: int, batch_size: int, updates: int, rounds: int, device) -> None:
     obs_dim = ExplorationConfig(n_agents_max=n_agents).observation_dim
-    batched = AttentionCritic(obs_dim, N_ACTIONS, n_agents)
-    looped = LoopedAttentionCritic(obs_dim, N_ACTIONS, n_agents)
+    # The trainer's critic: hidden 128, 4 heads, MAAC's 1/N gradient scaling and logit penalty.
+    critic = CriticConfig()
+    options = {
+        "hidden_dim": critic.hidden_dim,
+        "n_heads": critic.n_heads,
+        "grad_scale_shared": critic.grad_scale_shared,
+        "attention_logit_reg": critic.attention_logit_reg,
+    }
+    batched = AttentionCritic(obs_dim, N_ACTIONS, n_agents, **options)
+    looped = LoopedAttentionCritic(obs_dim, N_ACTIONS, n_agents, **options)
     looped.load_state_dict(batched.state_dict())
     batch = replay_batch(batch_size, n_agents, obs_dim, device)
     trainers = {"batched": Trainer(batched, obs_dim, n_agents, device)}
@@ -126,15 +158,21 @@ def bench(n_agents: int, batch_size: int, updates: int, rounds: int, device) -> 
         for key in ("loss_critic", "loss_actor")
     )
 
-    best = dict.fromkeys(trainers, math.inf)
+    kinds = {"full": "update", "critic": "critic_update"}
+    best = {(name, kind): math.inf for name in trainers for kind in kinds}
     for _ in range(rounds):
-        for name, trainer in trainers.items():
-            best[name] = min(best[name], timed_round(trainer, batch, updates, device))
-    ratio = best["looped"] / best["batched"]
+        for kind, method in kinds.items():
+            for name, trainer in trainers.items():
+                seconds = timed_round(getattr(trainer, method), batch, updates, device)
+                best[name, kind] = min(best[name, kind], seconds)
     for name in trainers:
+        cells = []
+        for kind in kinds:
+            ratio = best["looped", kind] / best["batched", kind] if name == "batched" else 1.0
+            cells += [f"{1e3 * best[name, kind]:.1f}", f"{ratio:.2f}"]
         print(
-            f"| {n_agents} | {name} | {batch_size} | {1 / best[name]:.1f} | "
-            f"{1e3 * best[name]:.1f} | {ratio if name == 'batched' else 1.0:.2f} | {gap:.1e} |"
+            f"| {n_agents} | {torch.get_num_threads()} | {name} | {batch_size} | "
+            f"{' | '.join(cells)} | {gap:.1e} |"
         )
 
 
@@ -146,27 +184,35 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=None, help="updates per timed round")
     parser.add_argument("--rounds", type=int, default=None, help="timed rounds per variant")
     parser.add_argument(
-        "--threads", type=int, default=1, help="torch threads (1: see the module docstring)"
+        "--threads",
+        type=int,
+        nargs="+",
+        default=[torch.get_num_threads()],
+        help="torch thread counts, one table row set each (default: one per core)",
     )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = parser.parse_args()
     tune_malloc()  # process-wide: every contender gets it alike
-    torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     batch = args.batch or (64 if args.quick else 1024)
-    updates = args.updates or (2 if args.quick else 10)
-    rounds = args.rounds or (2 if args.quick else 3)
+    updates = args.updates or (2 if args.quick else 4)
+    rounds = args.rounds or (2 if args.quick else 8)
     gpu = f", GPU {torch.cuda.get_device_name(device)}" if device.type == "cuda" else ""
     print(
-        f"machine: {cpu_model()}, {torch.get_num_threads()} torch threads, torch "
-        f"{torch.__version__}, torchrl {version('torchrl')}, tensordict {version('tensordict')}, "
-        f"python {platform.python_version()}; device {device}{gpu}"
+        f"machine: {cpu_model()}, torch {torch.__version__}, torchrl {version('torchrl')}, "
+        f"tensordict {version('tensordict')}, python {platform.python_version()}; "
+        f"device {device}{gpu}"
     )
-    print(f"\n## MAMECSLoss updates/s, best of {rounds} rounds of {updates} updates")
-    print("| agents | critic | batch | updates/s | ms/update | speed-up | loss gap |")
-    print("|---|---|---|---|---|---|---|")
-    for n_agents in args.agents:
-        bench(n_agents, batch, updates, rounds, device)
+    print(f"\n## MAMECSLoss update times, best of {rounds} rounds of {updates} updates")
+    print(
+        "| agents | threads | critic | batch | ms/update | speed-up | ms/critic update | "
+        "speed-up | loss gap |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for n_agents in args.agents:
+            bench(n_agents, batch, updates, rounds, device)
 
 
 if __name__ == "__main__":

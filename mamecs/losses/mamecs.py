@@ -38,7 +38,12 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-from mamecs.modules.attention_critic import CriticModule, agent_attention, attention_entropy
+from mamecs.modules.attention_critic import (
+    CriticModule,
+    StateFeatures,
+    agent_attention,
+    attention_entropy,
+)
 
 
 class MAMECSLoss(LossModule):
@@ -224,16 +229,44 @@ class MAMECSLoss(LossModule):
         return out.get(self.tensor_keys.logits)
 
     def _critic(
-        self, tensordict: TensorDictBase, params: TensorDictBase
+        self,
+        tensordict: TensorDictBase,
+        params: TensorDictBase,
+        need_weights: bool = True,
+        state: StateFeatures | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """(q_all [B, N, |A|], attention [B, H, N, N] or None, logit penalty or None)."""
+        """(q_all [B, N, |A|], attention [B, H, N, N] or None, logit penalty or None).
+
+        ``need_weights`` and ``state`` are ``AttentionCritic``'s cost hints (dropped for a
+        critic without them): the weights are only logged, and ``state`` is
+        ``_state_features`` of the same observations under the same ``params``.
+        """
+        options = {"need_weights": need_weights}
+        if state is not None:
+            options["state"] = state
         with params.to_module(self.critic_network):
-            out = self.critic_network(tensordict)
+            out = self.critic_network(tensordict, **options)
         attention = out.get(self.tensor_keys.attention, None)
         if attention is not None:
             attention = agent_attention(attention)
         penalty = getattr(self._raw_critic[0], "last_logit_penalty", None)
         return out.get(self.tensor_keys.state_action_value_all), attention, penalty
+
+    def _state_features(self, tensordict: TensorDictBase) -> StateFeatures | None:
+        """The current critic's action-free features at o, or None if it has none.
+
+        Both the critic regression (at the stored actions) and the policy baseline (at
+        sampled ones) evaluate the current critic at o: this part is computed once for both.
+        """
+        raw_critic = self._raw_critic[0]
+        if not hasattr(raw_critic, "state_features") or not isinstance(
+            self.critic_network, CriticModule
+        ):
+            return None
+        if "state" not in self.critic_network.module.options:
+            return None
+        with self.critic_network_params.to_module(self.critic_network):
+            return raw_critic.state_features(tensordict.get(self.tensor_keys.observation))
 
     def _inputs(self, tensordict: TensorDictBase) -> TensorDictBase:
         """A shallow selection of what the networks read, safe to write into."""
@@ -250,8 +283,9 @@ class MAMECSLoss(LossModule):
     # ------------------------------------------------------------------ losses
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The loss terms of one transition batch; see the module docstring."""
-        loss_critic, critic_info = self.critic_loss(tensordict)
-        loss_actor, actor_info = self.actor_loss(tensordict)
+        state = self._state_features(tensordict)
+        loss_critic, critic_info = self.critic_loss(tensordict, state)
+        loss_actor, actor_info = self.actor_loss(tensordict, state)
         out = {"loss_critic": loss_critic, "loss_actor": loss_actor, **critic_info}
         if self.auto_alpha:
             out["loss_alpha"] = self.alpha_loss(actor_info["agent_entropy"], actor_info["valid"])
@@ -260,12 +294,17 @@ class MAMECSLoss(LossModule):
         out["alpha"] = self._alpha
         return TensorDict(out, batch_size=[])
 
-    def critic_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        """Eq. (4)-(5): the joint soft-Q regression over the agents active at t."""
+    def critic_loss(
+        self, tensordict: TensorDictBase, state: StateFeatures | None = None
+    ) -> tuple[torch.Tensor, dict]:
+        """Eq. (4)-(5): the joint soft-Q regression over the agents active at t.
+
+        ``state``: ``_state_features(tensordict)``, when the caller shares it.
+        """
         keys = self.tensor_keys
         action, valid = tensordict.get(keys.action), tensordict.get(keys.mask).to(torch.bool)
         q_all, attention, penalty = self._critic(
-            self._inputs(tensordict), self.critic_network_params
+            self._inputs(tensordict), self.critic_network_params, state=state
         )
         q = q_all.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)  # Q_i(o, a), [B, N]
         target = self.target_value(tensordict).to(q.dtype)
@@ -294,7 +333,7 @@ class MAMECSLoss(LossModule):
         log_p = F.log_softmax(logits, -1)
         next_action = torch.distributions.Categorical(logits=logits).sample()
         inputs.set(keys.action, next_action)
-        q_all, _, _ = self._critic(inputs, self.target_critic_network_params)
+        q_all, _, _ = self._critic(inputs, self.target_critic_network_params, need_weights=False)
         soft_value = (log_p.exp() * (q_all - self._alpha * log_p)).sum(-1)  # [B, N]
         terminal = next_td.get(keys.departed) | next_td.get(keys.terminated)
         continues = next_td.get(keys.mask).to(torch.bool) & ~terminal.squeeze(-1).to(torch.bool)
@@ -302,11 +341,14 @@ class MAMECSLoss(LossModule):
         bootstrap = torch.where(continues, soft_value, torch.zeros_like(soft_value))
         return self.reward_scale * reward + self.gamma * bootstrap
 
-    def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+    def actor_loss(
+        self, tensordict: TensorDictBase, state: StateFeatures | None = None
+    ) -> tuple[torch.Tensor, dict]:
         """Eq. (6)-(7): the soft policy gradient with the exact counterfactual baseline.
 
         Returns the loss and a dict with, per agent-sample [B, N], the policy's ``agent_entropy``,
-        the ``valid`` mask, the sampled ``action`` and its ``advantage`` A_i.
+        the ``valid`` mask, the sampled ``action`` and its ``advantage`` A_i. ``state`` as in
+        ``critic_loss``.
         """
         keys = self.tensor_keys
         valid = tensordict.get(keys.mask).to(torch.bool)
@@ -317,7 +359,9 @@ class MAMECSLoss(LossModule):
         with torch.no_grad():
             action = torch.distributions.Categorical(logits=logits.detach()).sample()
             inputs.set(keys.action, action)
-            q_all, _, _ = self._critic(inputs, self.critic_network_params)
+            q_all, _, _ = self._critic(
+                inputs, self.critic_network_params, need_weights=False, state=state
+            )
             baseline = (p.detach() * q_all).sum(-1, keepdim=True)  # b(o, a_\i), eq. (7)
             advantage_all = q_all - baseline  # A_i for each own action, others fixed
         alpha = self._alpha

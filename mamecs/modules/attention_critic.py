@@ -24,7 +24,9 @@ reward normalisation in the loss (``MAMECSLoss(reward_scale=...)``) or the train
 
 from __future__ import annotations
 
+import inspect
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -38,6 +40,8 @@ ACTION_KEY: NestedKey = ("agents", "action")
 MASK_KEY: NestedKey = ("agents", "mask")
 STATE_ACTION_VALUE_ALL_KEY: NestedKey = ("agents", "state_action_value_all")
 ATTENTION_KEY: NestedKey = ("agents", "attention")
+# Keyword options of AttentionCritic.forward that other critics may lack (DiscreteActionCritic).
+CRITIC_OPTIONS = ("need_weights", "state")
 
 
 def scale_grad(tensor: torch.Tensor, scale: float) -> torch.Tensor:
@@ -85,16 +89,37 @@ class AgentLinear(nn.Module):
             bound = 1.0 / math.sqrt(self.in_features)
             nn.init.uniform_(self.bias, -bound, bound)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, columns: slice | None = None, add: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``x W^T + b``, or with ``columns`` only those input columns of W (x holds just
+        them), so that a layer over concatenated inputs is evaluated part by part: the first
+        part carries the bias, and each later part is accumulated onto it (``add``, which
+        then takes the place of b) by one fused multiply-add."""
         weight = scale_grad(self.weight, self.grad_scale)
-        bias = None if self.bias is None else scale_grad(self.bias, self.grad_scale)
+        if columns is not None:
+            weight = weight[..., columns]
         if self.n_agents is None:
-            return F.linear(x, weight, bias)
+            if add is None:
+                bias = None if self.bias is None else scale_grad(self.bias, self.grad_scale)
+                return F.linear(x, weight, bias)
+            flat = torch.addmm(
+                add.reshape(-1, self.out_features), x.reshape(-1, x.shape[-1]), weight.t()
+            )
+            return flat.view(add.shape)
         out = torch.einsum("...ni,noi->...no", x, weight)
-        return out if bias is None else out + bias
+        if add is not None:
+            return out + add
+        return out if self.bias is None else out + scale_grad(self.bias, self.grad_scale)
 
     def extra_repr(self) -> str:
         return f"{self.in_features}, {self.out_features}, n_agents={self.n_agents}"
+
+
+def _leaky_relu(x: torch.Tensor) -> torch.Tensor:
+    """LeakyReLU, in place when no graph is recorded. Under autograd it is not: the layers'
+    outputs are views, and an in-place op on a view costs a copy of its base in backward."""
+    return F.leaky_relu(x, inplace=not torch.is_grad_enabled())
 
 
 def check_heads(hidden_dim: int, n_heads: int) -> None:
@@ -127,6 +152,29 @@ def masked_softmax(logits: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
     return torch.softmax(filled, dim=-1) * allowed
 
 
+def fused_attention(
+    query: torch.Tensor, key: torch.Tensor, value: torch.Tensor, allowed: torch.Tensor
+) -> torch.Tensor:
+    """``masked_softmax(q k^T / sqrt(d), allowed) @ v`` without forming the weights.
+
+    Args:
+        query, key, value: ``[B, H, N, d]`` (views of ``[B, N, H*d]`` are fine: the fused
+            kernel reads strided heads without copying them).
+        allowed: ``[B, N, N]`` bool, shared by the heads.
+
+    Returns ``[B, H, N, d]``. Rows with nothing allowed get a zero message, as in
+    ``masked_softmax``: their finite fill gives a uniform row, zeroed afterwards.
+    """
+    *batch, h, n, d = query.shape
+    query, key, value = (x.reshape(-1, h, n, d) for x in (query, key, value))  # 4-D kernels
+    allowed = allowed.reshape(-1, n, n)
+    bias = torch.zeros(allowed.shape, dtype=query.dtype, device=query.device)
+    bias = bias.masked_fill_(~allowed, torch.finfo(query.dtype).min).unsqueeze(-3)
+    message = F.scaled_dot_product_attention(query, key, value, attn_mask=bias)
+    message = message * allowed.any(-1)[:, None, :, None].to(message.dtype)
+    return message.reshape(*batch, h, n, d)
+
+
 def attention_entropy(
     attention: torch.Tensor, mask: torch.Tensor, per_agent: bool = True
 ) -> torch.Tensor:
@@ -153,6 +201,14 @@ def attention_entropy(
     return total.sum(-1) / count.sum().clamp_min(1.0)
 
 
+class StateFeatures(NamedTuple):
+    """What ``AttentionCritic`` computes from the observations alone, ``[B, N, hid]`` each."""
+
+    sa_obs: torch.Tensor  # the observation columns of g's pre-activation, with its bias
+    query: torch.Tensor  # W_q s_i, all heads
+    head_state: torch.Tensor  # the s_i columns of f's first layer, with its bias
+
+
 class AttentionCritic(nn.Module):
     """The MAMECS/MAAC multi-head attention critic, batched over agents and heads.
 
@@ -174,6 +230,8 @@ class AttentionCritic(nn.Module):
     ``forward(obs [B, N, D], action [B, N, |A|], mask [B, N])`` returns
     ``(q_all [B, N, |A|], attention [B, H, N, N])``. Inactive slots get ``q_all = 0`` and
     zero attention rows; an active agent with no active other gets a zero message x_i.
+    ``need_weights=False`` skips the weights (fused attention) and ``state=`` reuses
+    ``state_features(obs)``; neither changes q_all.
     """
 
     def __init__(
@@ -221,47 +279,83 @@ class AttentionCritic(nn.Module):
         for module in self.shared_modules:
             module.grad_scale = 1.0 / self.n_agents if value else 1.0
 
+    def state_features(self, obs: torch.Tensor) -> StateFeatures:
+        """The part of the forward pass that the actions do not touch, ``[B, N, hid]`` each.
+
+        ``forward(obs, action, mask, state=critic.state_features(obs))`` equals
+        ``forward(obs, action, mask)``; computing the features once serves several joint
+        actions at the same observations (the loss's critic target and policy baseline).
+        """
+        hid = self.hidden_dim
+        s = _leaky_relu(self.state_encoder(obs))
+        return StateFeatures(
+            sa_obs=self.sa_encoder(obs, columns=slice(0, self.obs_dim)),
+            query=self.query(s),
+            head_state=self.q_fc1(s, columns=slice(0, hid)),
+        )
+
     def forward(
-        self, obs: torch.Tensor, action: torch.Tensor, mask: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        mask: torch.Tensor,
+        need_weights: bool = True,
+        state: StateFeatures | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Q for every action of every agent, and the attention weights.
 
         Args:
             obs: ``[B, N, D]`` observations.
             action: ``[B, N, |A|]`` one-hot actions (float).
             mask: ``[B, N]`` bool, active slots.
+            need_weights: return the attention weights. False computes the messages with
+                fused scaled-dot-product attention instead, which never forms the weights
+                (faster, same values), and returns None in their place.
+            state: ``state_features(obs)``, when already computed for these observations
+                with these parameters.
 
         Returns:
-            q_all ``[B, N, |A|]`` and attention ``[B, H, N, N]`` (row i: alpha_i.^h).
+            q_all ``[B, N, |A|]`` and attention ``[B, H, N, N]`` (row i: alpha_i.^h) or None.
         """
         *batch, n, _ = obs.shape
-        h, d = self.n_heads, self.head_dim
+        h, d, hid = self.n_heads, self.head_dim, self.hidden_dim
         mask = mask.to(torch.bool)
-        leaky = F.leaky_relu
-        e = leaky(self.sa_encoder(torch.cat([obs, action.to(obs.dtype)], -1)))  # [B, N, hid]
-        s = leaky(self.state_encoder(obs))  # [B, N, hid]
+        if state is None:
+            state = self.state_features(obs)
+        # g(o_j, a_j) over the concatenation [o_j, a_j], as the sum of its two column blocks.
+        e = self.sa_encoder(
+            action.to(obs.dtype), columns=slice(self.obs_dim, None), add=state.sa_obs
+        )
+        e = _leaky_relu(e)  # [B, N, hid]
 
         def heads(x: torch.Tensor) -> torch.Tensor:  # [B, N, H*d] -> [B, H, N, d]
             return x.reshape(*batch, n, h, d).transpose(-3, -2)
 
-        query, key = heads(self.query(s)), heads(self.key(e))
-        value = heads(leaky(self.value(e)))
-        logits = query @ key.transpose(-1, -2)  # [B, H, N, N]
-        allowed = attention_mask(mask).unsqueeze(-3)  # [B, 1, N, N]
-        # Scaled dot product, as MAAC and "Attention is all you need" do (eq. 3 is unscaled).
-        attention = masked_softmax(logits / math.sqrt(d), allowed)
-        message = (attention @ value).transpose(-3, -2).reshape(*batch, n, h * d)  # x_i
-        hidden = leaky(self.q_fc1(torch.cat([s, message], -1)))
+        query, key = heads(state.query), heads(self.key(e))
+        value = heads(_leaky_relu(self.value(e)))
+        allowed = attention_mask(mask)  # [B, N, N]
+        penalised = bool(self.attention_logit_reg) and (need_weights or torch.is_grad_enabled())
+        logits = query @ key.transpose(-1, -2) if need_weights or penalised else None
+        attention = None
+        if need_weights:
+            # Scaled dot product, as MAAC and "Attention is all you need" do (eq. 3 is unscaled).
+            attention = masked_softmax(logits / math.sqrt(d), allowed.unsqueeze(-3))
+            message = attention @ value
+        else:
+            message = fused_attention(query, key, value, allowed)
+        message = message.transpose(-3, -2).reshape(*batch, n, h * d)  # x_i
+        hidden = self.q_fc1(message, columns=slice(hid, None), add=state.head_state)
+        hidden = _leaky_relu(hidden)
         q_all = self.q_fc2(hidden) * mask[..., None]
-        self.last_logit_penalty = self._logit_penalty(logits, allowed, mask)
+        self.last_logit_penalty = (
+            self._logit_penalty(logits, allowed.unsqueeze(-3), mask) if penalised else None
+        )
         return q_all, attention
 
     def _logit_penalty(
         self, logits: torch.Tensor, allowed: torch.Tensor, mask: torch.Tensor
-    ) -> torch.Tensor | None:
+    ) -> torch.Tensor:
         """MAAC's regulariser: coef * sum_h mean_{active i} mean_{j} (logit_ij^h)^2."""
-        if not self.attention_logit_reg:
-            return None
         allowed = allowed.to(logits.dtype)
         per_agent = (logits.square() * allowed).sum(-1) / allowed.sum(-1).clamp_min(1.0)
         active = mask.to(logits.dtype).unsqueeze(-2)  # [B, 1, N]
@@ -274,20 +368,25 @@ class DiscreteActionCritic(nn.Module):
     Args:
         critic: a module with ``AttentionCritic``'s forward signature and an ``action_dim``.
 
-    ``forward(obs [B, N, D], action int [B, N], mask [B, N])`` returns
+    ``forward(obs [B, N, D], action int [B, N], mask [B, N], **options)`` returns
     ``(q_all [B, N, |A|], attention [B, N, H, N] or None)``: the attention is transposed so
     that agent i's rows over all heads sit at index i of the agent dim, which lets it live
     under ``"agents"`` next to the other per-agent entries (``agent_attention`` undoes it). A
-    critic without attention may return ``(q_all, None)``.
+    critic without attention may return ``(q_all, None)``. The ``options`` of
+    ``AttentionCritic.forward`` (``need_weights``, ``state``) are hints that change the cost,
+    not the values: they reach the critic when its forward takes them and are dropped when
+    it does not.
     """
 
     def __init__(self, critic: nn.Module) -> None:
         super().__init__()
         self.critic = critic
         self.action_dim = int(critic.action_dim)
+        parameters = inspect.signature(critic.forward).parameters
+        self.options = frozenset(name for name in CRITIC_OPTIONS if name in parameters)
 
     def forward(
-        self, obs: torch.Tensor, action: torch.Tensor, mask: torch.Tensor
+        self, obs: torch.Tensor, action: torch.Tensor, mask: torch.Tensor, **options
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         if action.dtype.is_floating_point or action.shape != obs.shape[:-1]:
             raise NotImplementedError(
@@ -296,7 +395,8 @@ class DiscreteActionCritic(nn.Module):
                 "continuous actions are not supported by this critic"
             )
         one_hot = F.one_hot(action.long(), self.action_dim).to(obs.dtype)
-        q_all, attention = self.critic(obs, one_hot, mask)
+        taken = {name: value for name, value in options.items() if name in self.options}
+        q_all, attention = self.critic(obs, one_hot, mask, **taken)
         return q_all, None if attention is None else agent_attention(attention)
 
 
@@ -351,8 +451,10 @@ class CriticModule(TensorDictModuleBase):
         """The wrapped critic (one-hot actions)."""
         return self.module.critic
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        q_all, attention = self.module(*(tensordict.get(key) for key in self.in_keys))
+    def forward(self, tensordict: TensorDictBase, **options) -> TensorDictBase:
+        """Writes q_all (and the attention, when computed); ``options`` as in
+        ``DiscreteActionCritic``."""
+        q_all, attention = self.module(*(tensordict.get(key) for key in self.in_keys), **options)
         value_key, attention_key = self.out_keys
         tensordict.set(value_key, q_all)
         if attention is not None:

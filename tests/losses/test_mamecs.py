@@ -1,5 +1,6 @@
 """MAMECSLoss: named terms, gradient routing, masking, the exact baseline, targets, learning."""
 
+import copy
 import math
 import warnings
 
@@ -103,6 +104,40 @@ def test_critic_loss_trains_the_critic_only_and_actor_loss_the_actor_only():
     assert all(g is None for g in grads(loss.actor_network_params))
     target_params = loss.target_critic_network_params.values(True, True)
     assert all(p.grad is None for p in target_params)
+
+
+def test_shared_critic_state_and_fused_passes_leave_the_losses_unchanged():
+    """The loss computes the critic's action-free features once and skips the attention
+    weights where it does not log them; a critic without these options gives the same terms."""
+
+    class PlainCritic(torch.nn.Module):
+        action_dim = A
+
+        def __init__(self, inner: AttentionCritic) -> None:
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, obs, action, mask):
+            return self.inner(obs, action, mask)
+
+        @property
+        def last_logit_penalty(self):
+            return self.inner.last_logit_penalty
+
+    torch.manual_seed(0)
+    policy = make_policy_network(D, N, hidden_dim=16)
+    critic = AttentionCritic(D, A, N, hidden_dim=16, n_heads=H, attention_logit_reg=1e-3)
+    loss = MAMECSLoss(copy.deepcopy(policy), copy.deepcopy(critic))
+    plain = MAMECSLoss(policy, PlainCritic(critic))
+    td = transition(4)
+    fast, slow = run(loss, td), run(plain, td)
+    for key in ("loss_critic", "loss_actor", "entropy", "q_mean", "attention_entropy"):
+        torch.testing.assert_close(fast[key], slow[key], msg=key)
+    (fast["loss_critic"] + fast["loss_actor"]).backward()
+    (slow["loss_critic"] + slow["loss_actor"]).backward()
+    for p1, p2 in zip(loss.parameters(), plain.parameters(), strict=True):
+        if p1.grad is not None or p2.grad is not None:
+            torch.testing.assert_close(p1.grad, p2.grad, rtol=1e-4, atol=1e-6)
 
 
 def test_inactive_agents_data_do_not_change_the_losses():

@@ -77,6 +77,75 @@ def test_batched_equals_looped_reference(seed):
         torch.testing.assert_close(p1.grad, p2.grad, rtol=1e-4, atol=1e-6, msg=name)
 
 
+@pytest.mark.parametrize("shared", [True, False])
+def test_fused_attention_and_shared_state_change_the_cost_not_the_values(shared):
+    """need_weights=False (fused attention) and a reused state give the same Q, penalty and
+    gradients as the plain forward, lone and absent agents included."""
+    obs, action, mask = inputs(3)
+    net = critic(shared_encoders=shared, attention_logit_reg=1e-3)
+    weight = torch.randn(B, N, A)
+
+    def run(**options):
+        net.zero_grad(set_to_none=True)
+        q_all, attention = net(obs, action, mask, **options)
+        ((q_all * weight).sum() + net.last_logit_penalty).backward()
+        grads = {name: p.grad.clone() for name, p in net.named_parameters()}
+        return q_all.detach(), attention, net.last_logit_penalty.detach(), grads
+
+    q_all, attention, penalty, grads = run()
+    for options in ({"need_weights": False}, {"need_weights": False, "state": "shared"}):
+        if "state" in options:
+            options["state"] = net.state_features(obs)
+        q_fused, no_attention, penalty_fused, grads_fused = run(**options)
+        assert no_attention is None and torch.isfinite(q_fused).all()
+        torch.testing.assert_close(q_fused, q_all, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(penalty_fused, penalty)
+        for name, grad in grads.items():
+            torch.testing.assert_close(grads_fused[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+    assert attention is not None
+    assert (q_all[1] == 0).all()  # nobody active
+
+
+def test_logit_penalty_is_skipped_only_without_weights_and_without_gradients():
+    obs, action, mask = inputs(4)
+    net = critic(attention_logit_reg=1e-3)
+    with torch.no_grad():
+        net(obs, action, mask)
+        assert net.last_logit_penalty is not None
+        net(obs, action, mask, need_weights=False)
+        assert net.last_logit_penalty is None
+
+
+def test_critic_options_are_dropped_for_a_critic_without_them():
+    class PlainCritic(torch.nn.Module):
+        """A critic with the bare signature: obs, one-hot action, mask."""
+
+        action_dim = A
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.inner = critic()
+
+        def forward(self, obs, action, mask):
+            return self.inner(obs, action, mask)
+
+    plain = PlainCritic()
+    module = CriticModule(plain)
+    assert module.module.options == frozenset()
+    assert CriticModule(plain.inner).module.options == {"need_weights", "state"}
+    obs, one_hot, mask = inputs(5)
+    td = TensorDict(
+        {
+            "agents": TensorDict(
+                {"observation": obs, "action": one_hot.argmax(-1), "mask": mask}, [B, N]
+            )
+        },
+        [B],
+    )
+    module(td, need_weights=False)  # a hint: the plain critic computes its weights anyway
+    torch.testing.assert_close(td["agents", "state_action_value_all"], plain(obs, one_hot, mask)[0])
+
+
 def test_attention_is_a_softmax_over_the_other_active_agents():
     obs, action, mask = inputs(1)
     _, attention = critic()(obs, action, mask)
