@@ -42,7 +42,7 @@ from mamecs.modules.attention_critic import (
     CriticModule,
     StateFeatures,
     agent_attention,
-    attention_entropy,
+    attention_entropies,
 )
 
 
@@ -319,8 +319,8 @@ class MAMECSLoss(LossModule):
         if attention is not None:
             flat = attention.detach().flatten(0, -4)  # [B, H, N, N] over any batch dims
             flat_valid = valid.flatten(0, -2)
-            info["attention_entropy"] = attention_entropy(flat, flat_valid, per_agent=False)
-            info["attention_entropy_per_agent"] = attention_entropy(flat, flat_valid)
+            per_head, per_agent = attention_entropies(flat, flat_valid)
+            info["attention_entropy"], info["attention_entropy_per_agent"] = per_head, per_agent
         return loss, info
 
     @torch.no_grad()

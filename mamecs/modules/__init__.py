@@ -5,7 +5,9 @@ from mamecs.modules.attention_critic import (
     AttentionCritic,
     CriticModule,
     DiscreteActionCritic,
+    StateFeatures,
     agent_attention,
+    attention_entropies,
     attention_entropy,
 )
 from mamecs.modules.policies import (
@@ -22,7 +24,9 @@ __all__ = [
     "CriticModule",
     "DiscreteActionCritic",
     "LoopedAttentionCritic",
+    "StateFeatures",
     "agent_attention",
+    "attention_entropies",
     "attention_entropy",
     "make_actor",
     "make_policy_network",

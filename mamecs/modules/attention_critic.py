@@ -191,14 +191,20 @@ def attention_entropy(
     Agents without an active other are left out: they attend to nobody, so their attention
     has no distribution. Uniform attention over k others has entropy log k.
     """
-    logs = torch.log(attention.clamp_min(torch.finfo(attention.dtype).tiny))
-    entropy = -(attention * logs).sum(-1)  # [B, H, N]
+    per_head, per_slot = attention_entropies(attention, mask)
+    return per_slot if per_agent else per_head
+
+
+def attention_entropies(
+    attention: torch.Tensor, mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both reductions of ``attention_entropy`` from one pass: ``([H], [H, N])``."""
+    entropy = -torch.xlogy(attention, attention).sum(-1)  # [B, H, N]; 0 log 0 = 0
     counted = (attention_mask(mask).sum(-1) > 0).to(entropy.dtype)[:, None, :]  # [B, 1, N]
     total = (entropy * counted).sum(0)  # [H, N]
     count = counted.sum(0)  # [1, N]
-    if per_agent:
-        return total / count  # 0 / 0 = NaN marks a slot with no sample
-    return total.sum(-1) / count.sum().clamp_min(1.0)
+    # 0 / 0 = NaN marks a slot with no sample.
+    return total.sum(-1) / count.sum().clamp_min(1.0), total / count
 
 
 class StateFeatures(NamedTuple):
@@ -355,11 +361,16 @@ class AttentionCritic(nn.Module):
     def _logit_penalty(
         self, logits: torch.Tensor, allowed: torch.Tensor, mask: torch.Tensor
     ) -> torch.Tensor:
-        """MAAC's regulariser: coef * sum_h mean_{active i} mean_{j} (logit_ij^h)^2."""
-        allowed = allowed.to(logits.dtype)
-        per_agent = (logits.square() * allowed).sum(-1) / allowed.sum(-1).clamp_min(1.0)
-        active = mask.to(logits.dtype).unsqueeze(-2)  # [B, 1, N]
-        return self.attention_logit_reg * (per_agent * active).sum() / active.sum().clamp_min(1.0)
+        """MAAC's regulariser: coef * sum_h mean_{active i} mean_{j} (logit_ij^h)^2.
+
+        The two means are one weight per (i, j) pair, shared by the heads: 1 / (number of
+        j allowed for i) / (number of active i), and zero where j is not allowed.
+        """
+        allowed = allowed.to(logits.dtype)  # [B, 1, N, N]; rows of inactive i are empty
+        per_row = allowed.sum(-1, keepdim=True).clamp_min(1.0)
+        n_active = mask.sum().clamp_min(1).to(logits.dtype)
+        weight = allowed / (per_row * n_active)
+        return self.attention_logit_reg * (logits.square() * weight).sum()
 
 
 class DiscreteActionCritic(nn.Module):
