@@ -1,4 +1,4 @@
-"""Updates per second of MAMECSLoss with the batched attention critic and MAAC's looped one.
+"""Update times of MAMECSLoss with the batched attention critic and MAAC's looped one.
 
     python experiments/bench_train.py            # batch 1024, 4 and 16 agents
     python experiments/bench_train.py --quick    # batch 64, a few updates, for a smoke run
@@ -11,14 +11,14 @@ hidden 128, 4 heads, MAAC's 1/N gradient scaling and attention-logit penalty). B
 have the same weights (``LoopedAttentionCritic`` loads the batched critic's ``state_dict``)
 and the same observation size as the exploration env; the batch is random, with each slot
 active with probability 0.75. The critic's half of the update, MAAC's ``update_critic`` (the
-target policy and critic at o', the critic regression, its backward and Adam step), is timed
-on its own too: it is what the two critics do differently. The variants are timed in
-alternating rounds of 4 updates
-(one collected batch's worth) and the best round of each is kept, so that a machine whose
-speed drifts penalises both alike; the ratio is from this run.
+target policy and critic at o', the critic regression, its backward, clipping and Adam step),
+is timed on its own too: it is what the two critics do differently. The variants are timed in
+alternating rounds of 4 updates (one collected batch's worth) and the best round of each is
+kept, so that a machine whose speed drifts penalises both alike; the ratio is from this run.
 
 ``--threads 1 2`` runs the whole table once per torch thread count (default: torch's own,
-one per core).
+one per core). On a machine shared with other jobs, several threads wait for each other at
+every op, so a multi-thread row partly measures the neighbours; the 1-thread row does not.
 """
 
 from __future__ import annotations

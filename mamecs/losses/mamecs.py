@@ -241,9 +241,11 @@ class MAMECSLoss(LossModule):
         critic without them): the weights are only logged, and ``state`` is
         ``_state_features`` of the same observations under the same ``params``.
         """
-        options = {"need_weights": need_weights}
-        if state is not None:
-            options["state"] = state
+        options = {}
+        if isinstance(self.critic_network, CriticModule):  # other modules take no options
+            options["need_weights"] = need_weights
+            if state is not None:
+                options["state"] = state
         with params.to_module(self.critic_network):
             out = self.critic_network(tensordict, **options)
         attention = out.get(self.tensor_keys.attention, None)

@@ -17,7 +17,8 @@ come from s_i for the same reason: agent i's own action reaches Q_i only through
 
 MAAC's stabilisers, named and switchable here: ``grad_scale_shared`` (the 1/N scaling of the
 gradients of the modules every agent's Q flows through) and ``attention_logit_reg`` (the
-penalty on squared attention logits, left in ``last_logit_penalty`` for the loss to add).
+penalty on squared attention logits, left in ``last_logit_penalty`` for the loss to add;
+it is None when there is nothing to differentiate and no weights were asked for).
 The other two live elsewhere: gradient-norm clipping in the trainer's optimiser step and
 reward normalisation in the loss (``MAMECSLoss(reward_scale=...)``) or the trainer.
 """
@@ -95,7 +96,7 @@ class AgentLinear(nn.Module):
         """``x W^T + b``, or with ``columns`` only those input columns of W (x holds just
         them), so that a layer over concatenated inputs is evaluated part by part: the first
         part carries the bias, and each later part is accumulated onto it (``add``, which
-        then takes the place of b) by one fused multiply-add."""
+        then takes the place of b), in one ``addmm`` when the weights are shared."""
         weight = scale_grad(self.weight, self.grad_scale)
         if columns is not None:
             weight = weight[..., columns]
@@ -163,15 +164,17 @@ def fused_attention(
         allowed: ``[B, N, N]`` bool, shared by the heads.
 
     Returns ``[B, H, N, d]``. Rows with nothing allowed get a zero message, as in
-    ``masked_softmax``: their finite fill gives a uniform row, zeroed afterwards.
+    ``masked_softmax``. No row is masked whole (a kernel may answer NaN for one): such a row
+    keeps a zero bias, and its uniform message is replaced by zeros afterwards.
     """
     *batch, h, n, d = query.shape
     query, key, value = (x.reshape(-1, h, n, d) for x in (query, key, value))  # 4-D kernels
     allowed = allowed.reshape(-1, n, n)
+    anyone = allowed.any(-1, keepdim=True)  # [B, N, 1]
     bias = torch.zeros(allowed.shape, dtype=query.dtype, device=query.device)
-    bias = bias.masked_fill_(~allowed, torch.finfo(query.dtype).min).unsqueeze(-3)
+    bias = bias.masked_fill_(anyone & ~allowed, float("-inf")).unsqueeze(-3)
     message = F.scaled_dot_product_attention(query, key, value, attn_mask=bias)
-    message = message * allowed.any(-1)[:, None, :, None].to(message.dtype)
+    message = torch.where(anyone.unsqueeze(-3), message, 0.0)
     return message.reshape(*batch, h, n, d)
 
 
@@ -290,7 +293,8 @@ class AttentionCritic(nn.Module):
 
         ``forward(obs, action, mask, state=critic.state_features(obs))`` equals
         ``forward(obs, action, mask)``; computing the features once serves several joint
-        actions at the same observations (the loss's critic target and policy baseline).
+        actions at the same observations and parameters (the loss's critic regression at
+        the stored actions and its policy baseline at sampled ones).
         """
         hid = self.hidden_dim
         s = _leaky_relu(self.state_encoder(obs))
@@ -406,6 +410,11 @@ class DiscreteActionCritic(nn.Module):
                 "continuous actions are not supported by this critic"
             )
         one_hot = F.one_hot(action.long(), self.action_dim).to(obs.dtype)
+        unknown = set(options) - set(CRITIC_OPTIONS)
+        if unknown:
+            raise TypeError(
+                f"unknown critic options {sorted(unknown)}: the options are {CRITIC_OPTIONS}"
+            )
         taken = {name: value for name, value in options.items() if name in self.options}
         q_all, attention = self.critic(obs, one_hot, mask, **taken)
         return q_all, None if attention is None else agent_attention(attention)
@@ -463,11 +472,14 @@ class CriticModule(TensorDictModuleBase):
         return self.module.critic
 
     def forward(self, tensordict: TensorDictBase, **options) -> TensorDictBase:
-        """Writes q_all (and the attention, when computed); ``options`` as in
-        ``DiscreteActionCritic``."""
+        """Writes q_all and the attention; ``options`` as in ``DiscreteActionCritic``. When
+        no attention was computed, an attention entry left from an earlier call is removed,
+        so that what the tensordict holds always belongs to its q_all."""
         q_all, attention = self.module(*(tensordict.get(key) for key in self.in_keys), **options)
         value_key, attention_key = self.out_keys
         tensordict.set(value_key, q_all)
         if attention is not None:
             tensordict.set(attention_key, attention)
+        elif attention_key in tensordict.keys(include_nested=True):
+            del tensordict[attention_key]
         return tensordict

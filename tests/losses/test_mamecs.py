@@ -124,13 +124,37 @@ def test_shared_critic_state_and_fused_passes_leave_the_losses_unchanged():
         def last_logit_penalty(self):
             return self.inner.last_logit_penalty
 
+    class RecordingCritic(AttentionCritic):
+        """Notes each state_features call and each forward's options."""
+
+        calls: list = []
+
+        def state_features(self, obs):
+            self.calls.append("state_features")
+            return super().state_features(obs)
+
+        def forward(self, obs, action, mask, need_weights=True, state=None):
+            self.calls.append((need_weights, state is not None))
+            return super().forward(obs, action, mask, need_weights, state)
+
     torch.manual_seed(0)
     policy = make_policy_network(D, N, hidden_dim=16)
     critic = AttentionCritic(D, A, N, hidden_dim=16, n_heads=H, attention_logit_reg=1e-3)
-    loss = MAMECSLoss(copy.deepcopy(policy), copy.deepcopy(critic))
+    recording = RecordingCritic(D, A, N, hidden_dim=16, n_heads=H, attention_logit_reg=1e-3)
+    recording.load_state_dict(critic.state_dict())
+    loss = MAMECSLoss(copy.deepcopy(policy), recording)
     plain = MAMECSLoss(policy, PlainCritic(critic))
     td = transition(4)
     fast, slow = run(loss, td), run(plain, td)
+    # Once for both passes at o; the target pass at o' computes its own (target parameters);
+    # weights only in the logged regression pass.
+    assert recording.calls == [
+        "state_features",
+        (True, True),  # the regression at (o, a)
+        (False, False),  # the target at o'...
+        "state_features",  # ...from its own features
+        (False, True),  # the baseline at o, sampled actions
+    ]
     for key in ("loss_critic", "loss_actor", "entropy", "q_mean", "attention_entropy"):
         torch.testing.assert_close(fast[key], slow[key], msg=key)
     (fast["loss_critic"] + fast["loss_actor"]).backward()

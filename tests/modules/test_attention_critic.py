@@ -144,6 +144,14 @@ def test_critic_options_are_dropped_for_a_critic_without_them():
     )
     module(td, need_weights=False)  # a hint: the plain critic computes its weights anyway
     torch.testing.assert_close(td["agents", "state_action_value_all"], plain(obs, one_hot, mask)[0])
+    with pytest.raises(TypeError, match="need_weight"):
+        module(td, need_weight=False)  # a misspelt option is an error, not a silent no-op
+    # Without weights, an attention entry left by an earlier call does not survive.
+    fast = CriticModule(plain.inner)
+    fast(td)
+    assert ("agents", "attention") in td.keys(include_nested=True)
+    fast(td, need_weights=False)
+    assert ("agents", "attention") not in td.keys(include_nested=True)
 
 
 def test_attention_is_a_softmax_over_the_other_active_agents():
