@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from mamecs.allocator import tune_malloc
+from mamecs.configs import PRESETS
 from mamecs.envs.config import ExplorationConfig
 from mamecs.envs.exploration import ExplorationEnv
 from mamecs.envs.heuristics import METRICS, FrontierPolicy, RandomPolicy, run_episodes
@@ -30,7 +31,6 @@ try:
 except ImportError:  # optional: plain prints instead
     tqdm = None
 
-PRESETS = ("explore4", "explore16")
 POLICIES = ("random", "frontier")
 DEFAULT_JSON = Path(__file__).resolve().parent / "results" / "baselines.json"
 

@@ -57,6 +57,7 @@ from machine import cpu_model, version
 from mamecs.allocator import tune_malloc
 from mamecs.envs.config import ExplorationConfig
 from mamecs.envs.exploration import ExplorationEnv
+from mamecs.envs.pettingzoo import ExplorationParallelEnv
 
 AGENTS = (4, 16)
 EPISODE = 60  # the exploration episode; MPE2 runs with max_cycles = EPISODE
@@ -248,10 +249,6 @@ def mpe2_simple_spread(n_agents: int, n_steps: int) -> Contender | Row:
 
 def adapter(n_agents: int, n_steps: int) -> Contender | Row:
     """Our PettingZoo adapter, one env on the CPU."""
-    try:
-        from mamecs.envs.pettingzoo import ExplorationParallelEnv
-    except ImportError as error:
-        return Row("ours PettingZoo", "episode", n_agents, 1, None, f"skipped: {error}")
     config = ExplorationConfig.explore4() if n_agents == 4 else ExplorationConfig.explore16()
     env = ExplorationParallelEnv(config, seed=0)
     return pettingzoo_contender("ours PettingZoo", env, n_agents, n_steps, "single env, CPU")

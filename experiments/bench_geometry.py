@@ -12,12 +12,12 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import platform
 import time
 
 import numpy as np
 import shapely
 import torch
+from machine import cpu_model
 from shapely.geometry import Point
 from shapely.geometry import box as shapely_box
 
@@ -158,7 +158,7 @@ def main() -> None:
     args = parser.parse_args()
     tune_malloc()
     print(
-        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"machine: {cpu_model()}, {os.cpu_count()} cores, "
         f"torch {torch.__version__} with {torch.get_num_threads()} threads, "
         f"numpy {np.__version__}, shapely {shapely.__version__}"
     )

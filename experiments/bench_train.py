@@ -34,10 +34,12 @@ from tensordict import TensorDict
 from torchrl.objectives import SoftUpdate
 
 from mamecs.allocator import tune_malloc
+from mamecs.builders import build_critic
 from mamecs.configs import AlgorithmConfig, CriticConfig
 from mamecs.envs import ExplorationConfig
 from mamecs.losses import MAMECSLoss
-from mamecs.modules import AttentionCritic, LoopedAttentionCritic, make_policy_network
+from mamecs.modules import LoopedAttentionCritic, make_policy_network
+from mamecs.train import optimise
 
 N_ACTIONS = 5
 
@@ -95,13 +97,12 @@ class Trainer:
 
     def update(self, batch: TensorDict) -> TensorDict:
         out = self.loss(batch)
-        self.critic_opt.zero_grad(set_to_none=True)
-        self.actor_opt.zero_grad(set_to_none=True)
-        (out["loss_critic"] + out["loss_actor"]).backward()
-        torch.nn.utils.clip_grad_norm_(self.critic_params, self.max_grad_norm)
-        torch.nn.utils.clip_grad_norm_(self.actor_params, self.max_grad_norm)
-        self.critic_opt.step()
-        self.actor_opt.step()
+        optimise(
+            out,
+            [self.critic_opt, self.actor_opt],
+            [self.critic_params, self.actor_params],
+            self.max_grad_norm,
+        )
         self.updater.step()
         return out
 
@@ -134,15 +135,16 @@ def timed_round(update, batch: TensorDict, updates: int, device) -> float:
 def bench(n_agents: int, batch_size: int, updates: int, rounds: int, device) -> None:
     obs_dim = ExplorationConfig(n_agents_max=n_agents).observation_dim
     # The trainer's critic: hidden 128, 4 heads, MAAC's 1/N gradient scaling and logit penalty.
-    critic = CriticConfig()
-    options = {
-        "hidden_dim": critic.hidden_dim,
-        "n_heads": critic.n_heads,
-        "grad_scale_shared": critic.grad_scale_shared,
-        "attention_logit_reg": critic.attention_logit_reg,
-    }
-    batched = AttentionCritic(obs_dim, N_ACTIONS, n_agents, **options)
-    looped = LoopedAttentionCritic(obs_dim, N_ACTIONS, n_agents, **options)
+    batched = build_critic(CriticConfig(), obs_dim, N_ACTIONS, n_agents)
+    looped = LoopedAttentionCritic(
+        obs_dim,
+        N_ACTIONS,
+        n_agents,
+        hidden_dim=batched.hidden_dim,
+        n_heads=batched.n_heads,
+        grad_scale_shared=batched.grad_scale_shared,
+        attention_logit_reg=batched.attention_logit_reg,
+    )
     looped.load_state_dict(batched.state_dict())
     batch = replay_batch(batch_size, n_agents, obs_dim, device)
     trainers = {"batched": Trainer(batched, obs_dim, n_agents, device)}

@@ -147,26 +147,13 @@ def train(cfg: TrainConfig, run_dir: str | Path) -> dict[str, Any]:
             for _ in range(cfg.algorithm.updates_per_batch):
                 sample = buffer.sample().to(device)
                 terms = loss(sample)
-                total = terms["loss_critic"] + terms["loss_actor"]
-                if optim_alpha is not None:
-                    total = total + terms["loss_alpha"]
                 _stop_if_diverged(terms, updates, save)
-                optim_actor.zero_grad(set_to_none=True)
-                optim_critic.zero_grad(set_to_none=True)
-                if optim_alpha is not None:
-                    optim_alpha.zero_grad(set_to_none=True)
-                total.backward()
-                if cfg.algorithm.max_grad_norm > 0:
-                    torch.nn.utils.clip_grad_norm_(
-                        learner.critic_parameters, cfg.algorithm.max_grad_norm
-                    )
-                    torch.nn.utils.clip_grad_norm_(
-                        learner.actor_parameters, cfg.algorithm.max_grad_norm
-                    )
-                optim_critic.step()
-                optim_actor.step()
-                if optim_alpha is not None:
-                    optim_alpha.step()
+                optimise(
+                    terms,
+                    [optim for optim in (optim_critic, optim_actor, optim_alpha) if optim],
+                    [learner.critic_parameters, learner.actor_parameters],
+                    cfg.algorithm.max_grad_norm,
+                )
                 target_update.step()
                 updates += 1
             loss_stats = _loss_stats(terms)
@@ -206,6 +193,28 @@ def train(cfg: TrainConfig, run_dir: str | Path) -> dict[str, Any]:
     save()
     log.close()
     return last_eval
+
+
+def optimise(
+    terms,
+    optimisers: list[torch.optim.Optimizer],
+    clipped: list[list[torch.nn.Parameter]],
+    max_grad_norm: float,
+) -> None:
+    """One optimiser step on a loss's terms: one backward of their sum (``loss_alpha``
+    included when present), each group in ``clipped`` clipped to ``max_grad_norm`` (0: no
+    clipping), then every optimiser's step."""
+    total = terms["loss_critic"] + terms["loss_actor"]
+    if "loss_alpha" in terms.keys():
+        total = total + terms["loss_alpha"]
+    for optimiser in optimisers:
+        optimiser.zero_grad(set_to_none=True)
+    total.backward()
+    if max_grad_norm > 0:
+        for parameters in clipped:
+            torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
+    for optimiser in optimisers:
+        optimiser.step()
 
 
 def _episode_stats(batch) -> dict[str, float]:

@@ -20,7 +20,6 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
 
-from mamecs.envs.config import DISCRETE_DIRECTIONS
 from mamecs.envs.exploration import ExplorationEnv
 
 ACTION_KEY = ("agents", "action")
@@ -49,9 +48,6 @@ class RandomPolicy:
     def __init__(self, env: ExplorationEnv, seed: int | None = None) -> None:
         self.env = env
         self.generator = _make_generator(env.device, seed)
-
-    def set_seed(self, seed: int) -> None:
-        self.generator.manual_seed(int(seed))
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
         env, cfg = self.env, self.env.config
@@ -160,9 +156,6 @@ class FrontierPolicy:
         self.gain_resolution = int(gain_resolution)
         self.replan = bool(replan)
 
-        n = env.n_agents
-        self._slots = torch.arange(n, device=dev)
-        self._not_self = ~torch.eye(n, dtype=torch.bool, device=dev)  # [N, N]
         # Target points [T, 2]: coarse cell centers, flat index row * C + col (row = y,
         # col = x), pulled in from the walls so that reaching one never touches a wall.
         side = cfg.map_size / self.coarse
@@ -173,7 +166,6 @@ class FrontierPolicy:
             self._inset, cfg.map_size - self._inset
         )
         self._target_gap = torch.cdist(self.targets, self.targets)  # [T, T]
-        self._discrete = torch.tensor(DISCRETE_DIRECTIONS, device=dev)  # [5, 2]
         angles = torch.arange(8, device=dev) * (math.pi / 4)
         compass = torch.stack([angles.cos(), angles.sin()], -1)
         # Compass forces reach the box's edge: diagonals are (±1, ±1), the strongest allowed.
@@ -222,7 +214,7 @@ class FrontierPolicy:
         cos = (offset * vel[:, :, None]).sum(-1) / (dist * speed).clamp(min=1e-9)
         cost = dist * (1.0 + self.heading_weight * (1.0 - cos) * (speed > 1e-3))
         # A unique tie-break by slot, so the auction never has two winners for one target.
-        cost = cost + self._slots.to(cost.dtype)[None, :, None] * 1e-6
+        cost = cost + self.env._slots.to(cost.dtype)[None, :, None] * 1e-6
         open_ = self.frontier()[:, None] & active[..., None]  # [B, N, T]
         cost = torch.where(open_, cost, math.inf)
 
@@ -259,7 +251,7 @@ class FrontierPolicy:
 
         # Teammates: repel from where they will be after this step.
         ahead = pos + vel * cfg.dt
-        pair = active[:, :, None] & active[:, None, :] & self._not_self
+        pair = active[:, :, None] & active[:, None, :] & self.env._not_self
         away = pos[:, :, None] - ahead[:, None]  # [B, N, N, 2]
         dist = away.norm(dim=-1).clamp(min=1e-9)
         strength = ((2 * cfg.body_radius + self.margin - dist) / self.margin).clamp(0, 1) * pair
@@ -310,7 +302,7 @@ class FrontierPolicy:
         env, cfg = self.env, self.env.config
         b, n = env.num_envs, env.n_agents
         if cfg.action_type == "discrete":
-            return self._discrete.expand(b, n, -1, -1)
+            return self.env._directions.expand(b, n, -1, -1)
         coast = env.vel * (1.0 - cfg.damping)
         exact = ((desired - coast) * cfg.mass / (cfg.dt * cfg.force_scale)).clamp(-1, 1)
         return torch.cat([exact[:, :, None], self._compass.expand(b, n, -1, -1)], 2)
@@ -353,7 +345,7 @@ class FrontierPolicy:
         ok, index = self._nearest(env.obstacles, env.obstacle_active[:, None, :])
         ok = (ok & active[..., None])[..., None]
         obstacles = torch.where(ok, self._gather(env.obstacles, index), far)  # [B, N, k, 2]
-        mate_ok, mate_index = self._nearest(pos, active[:, None, :] & self._not_self)
+        mate_ok, mate_index = self._nearest(pos, active[:, None, :] & self.env._not_self)
         mate_ok = mate_ok & active[..., None]
 
         def mates_along(paths: torch.Tensor) -> torch.Tensor:
@@ -370,7 +362,7 @@ class FrontierPolicy:
         levels, hazard, gains = [], [], []
         for h in range(h_len):
             if h > 0:  # every node branches into the discrete forces
-                p, v, force = p[..., None, :], v[..., None, :], self._discrete
+                p, v, force = p[..., None, :], v[..., None, :], self.env._directions
             v = v * (1.0 - cfg.damping) + force * (cfg.force_scale / cfg.mass * cfg.dt)
             v = v * (cfg.max_speed / v.norm(dim=-1, keepdim=True).clamp(min=cfg.max_speed))
             p = p + v * cfg.dt

@@ -241,11 +241,9 @@ class MAMECSLoss(LossModule):
         critic without them): the weights are only logged, and ``state`` is
         ``_state_features`` of the same observations under the same ``params``.
         """
-        options = {}
-        if isinstance(self.critic_network, CriticModule):  # other modules take no options
-            options["need_weights"] = need_weights
-            if state is not None:
-                options["state"] = state
+        options = {"need_weights": need_weights, "state": state}
+        if not isinstance(self.critic_network, CriticModule):  # other modules take no options
+            options = {}
         with params.to_module(self.critic_network):
             out = self.critic_network(tensordict, **options)
         attention = out.get(self.tensor_keys.attention, None)
@@ -261,11 +259,10 @@ class MAMECSLoss(LossModule):
         sampled ones) evaluate the current critic at o: this part is computed once for both.
         """
         raw_critic = self._raw_critic[0]
-        if not hasattr(raw_critic, "state_features") or not isinstance(
-            self.critic_network, CriticModule
-        ):
-            return None
-        if "state" not in self.critic_network.module.options:
+        takes_state = isinstance(self.critic_network, CriticModule) and (
+            "state" in self.critic_network.module.options
+        )
+        if not (takes_state and hasattr(raw_critic, "state_features")):
             return None
         with self.critic_network_params.to_module(self.critic_network):
             return raw_critic.state_features(tensordict.get(self.tensor_keys.observation))
