@@ -23,8 +23,11 @@ spell from landing on one side of a ratio only.
   "episode" rows report active-agent-steps, and an "after step 24" variant times steps 25-60
   only (reset and the first 24 steps untimed), when the arrival waves are over. Arrivals at an
   occupied arrival point are dropped, so even then fewer than 16 slots are active on average
-  (the "mean active" column). The step is dense over all slots, active or not, so its cost
-  does not depend on how many are active.
+  (the "mean active" column). The torch step is dense over all slots, active or not, so its
+  cost does not depend on how many are active; the compiled one skips empty slots.
+  Both implementations of the step are timed (``--backends``): "ours (numba)", the compiled
+  per-environment loops that ``backend="auto"`` picks on a CPU, and "ours (torch)", the
+  whole-tensor torch ops that run on any device.
 * VMAS ``dispersion`` (N agents, N food, no collisions), batched over ``num_envs`` on the same
   device; its discrete action space is Discrete(9) per agent (3 x 3 with diagonals), read from
   ``env.action_space``. VMAS loops over agents (and here food) in Python at every step.
@@ -144,10 +147,13 @@ def sync(device: torch.device) -> None:
 
 
 # ---------------------------------------------------------------------- simulators
-def ours(n_agents: int, num_envs: int, device: torch.device, n_steps: int) -> list[Contender]:
+def ours(
+    n_agents: int, num_envs: int, device: torch.device, n_steps: int, backend: str
+) -> list[Contender]:
     """ExplorationEnv: the whole-episode window, and for explore16 also steps after arrivals."""
     config = ExplorationConfig.explore4() if n_agents == 4 else ExplorationConfig.explore16()
-    env = ExplorationEnv(config, num_envs=num_envs, device=device, seed=0)
+    env = ExplorationEnv(config, num_envs=num_envs, device=device, seed=0, backend=backend)
+    name = f"ours ({backend})"
     gen = torch.Generator(device=env.device).manual_seed(0)
     shape = (num_envs, env.n_agents)
     state = {"td": env.reset()}
@@ -166,7 +172,7 @@ def ours(n_agents: int, num_envs: int, device: torch.device, n_steps: int) -> li
         state["td"] = env.reset()
         return run(n)
 
-    contenders = [Contender("ours", "episode", n_agents, num_envs, n_steps, episode)]
+    contenders = [Contender(name, "episode", n_agents, num_envs, n_steps, episode)]
     waves = math.ceil((config.n_agents_max - config.n_agents_initial) / config.arrivals_per_wave)
     filled = waves * config.arrival_every  # the step of the last arrival wave (24 for explore16)
     if 0 < filled < EPISODE:
@@ -178,7 +184,7 @@ def ours(n_agents: int, num_envs: int, device: torch.device, n_steps: int) -> li
         steps = min(n_steps, EPISODE - filled)
         variant = f"after step {filled}"
         contenders.append(
-            Contender("ours", variant, n_agents, num_envs, steps, run, setup=fast_forward)
+            Contender(name, variant, n_agents, num_envs, steps, run, setup=fast_forward)
         )
     return contenders
 
@@ -296,15 +302,16 @@ def print_all(rows: list[Row]) -> None:
 def print_ratios(ours: list[Row], vmas: dict, mpe2: dict) -> None:
     print("\n## Ours against VMAS dispersion (same num_envs) and MPE2 simple_spread (single env †)")
     print(
-        "| agents | num_envs | ours variant | ours env-steps/s | VMAS env-steps/s "
+        "| agents | num_envs | ours | variant | ours env-steps/s | VMAS env-steps/s "
         "| MPE2 env-steps/s † | ours/VMAS env | ours/VMAS agent | ours/MPE2 env "
         "| ours/MPE2 agent |"
     )
-    print("|---" * 10 + "|")
+    print("|---" * 11 + "|")
     for r in ours:
         v, m = vmas.get((r.n_agents, r.num_envs)), mpe2.get(r.n_agents)
         print(
-            f"| {r.n_agents} | {r.num_envs} | {r.variant} | {speed(r.timing)} | {speed(v)} "
+            f"| {r.n_agents} | {r.num_envs} | {r.simulator} | {r.variant} | {speed(r.timing)} "
+            f"| {speed(v)} "
             f"| {speed(m)} | {ratio(r.timing, v)} | {ratio(r.timing, v, agents=True)} "
             f"| {ratio(r.timing, m)} | {ratio(r.timing, m, agents=True)} |"
         )
@@ -354,6 +361,13 @@ def main() -> None:
     )
     parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of timing")
     parser.add_argument("--num-envs", type=int, nargs="+", default=None, help="batch sizes")
+    parser.add_argument(
+        "--backends",
+        nargs="+",
+        default=None,
+        choices=["numba", "torch"],
+        help="our step's implementations to time (default: both on a CPU, torch on a GPU)",
+    )
     args = parser.parse_args()
     tune_malloc()  # process-wide: every contender gets it alike
     n_steps = args.steps or (10 if args.quick else EPISODE)
@@ -362,6 +376,7 @@ def main() -> None:
     min_seconds = args.min_seconds if args.min_seconds is not None else (0.2 if args.quick else 1.0)
     sizes = args.num_envs or ([1, 64] if args.quick else [1, 64, 1024])
     device = torch.device(args.device)
+    backends = args.backends or (["numba", "torch"] if device.type == "cpu" else ["torch"])
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     torch.set_num_threads(cores)
@@ -383,12 +398,8 @@ def main() -> None:
     for n_agents in AGENTS:
         for num_envs in sizes:
             progress(f"ours and VMAS, {n_agents} agents, {num_envs} envs")
-            *mine, theirs = timed(
-                [
-                    *ours(n_agents, num_envs, device, n_steps),
-                    vmas_dispersion(n_agents, num_envs, device, n_steps),
-                ]
-            )
+            mine = [c for b in backends for c in ours(n_agents, num_envs, device, n_steps, b)]
+            *mine, theirs = timed([*mine, vmas_dispersion(n_agents, num_envs, device, n_steps)])
             ours_rows += mine
             vmas_rows.append(theirs)
         progress(f"MPE2 and adapter, {n_agents} agents")

@@ -1,4 +1,6 @@
-"""Keeps freed memory in the process instead of handing it back to the OS at once (glibc).
+"""Memory placement for the hot path: glibc's thresholds, and huge pages for the raster.
+
+``tune_malloc`` keeps freed memory in the process instead of handing it back to the OS at once.
 
 The env step and the learner's update allocate tensors of a few MB to a few tens of MB, many
 times a second. By default glibc serves those from fresh ``mmap`` regions or trims them off
@@ -10,6 +12,12 @@ batch 1024 about 25% faster, the 1024 x 16 env step 10-20% faster.
 
 Only the entry points call it (training, evaluation, the benchmarks, the test session), never
 an import: the setting is process-wide. ``MAMECS_TUNE_MALLOC=0`` leaves glibc's defaults.
+
+``zeros_on_huge_pages`` allocates a large buffer that is read at scattered places every step
+(the coverage raster, tens of MB at 1024 environments) on 2 MiB pages where the kernel allows
+them (Linux transparent huge pages in ``madvise`` or ``always`` mode), so that those reads do
+not each miss the TLB. Measured at 1024 x 16 on the 2-core VM, 4 alternating runs: the compiled
+env step 31-33 ms on 4 KiB pages, 25 ms on huge pages. Elsewhere it is plain ``torch.zeros``.
 """
 
 from __future__ import annotations
@@ -19,10 +27,14 @@ import ctypes.util
 import os
 import sys
 
+import torch
+
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 MMAP_THRESHOLD = 32 << 20  # glibc's upper limit on 64-bit systems
 TRIM_THRESHOLD = 1 << 30
+HUGE_PAGE = 2 << 20
+_MADV_HUGEPAGE = 14
 
 
 def tune_malloc() -> bool:
@@ -40,3 +52,20 @@ def tune_malloc() -> bool:
     return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(
         mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
     )
+
+
+def zeros_on_huge_pages(numel: int, device: torch.device) -> torch.Tensor:
+    """A zeroed uint8 tensor [numel], on transparent huge pages where possible (CPU, Linux)."""
+    if device.type != "cpu" or numel < 2 * HUGE_PAGE or not sys.platform.startswith("linux"):
+        return torch.zeros(numel, dtype=torch.uint8, device=device)
+    # Untouched pages of a fresh mapping take the advice; the spare page aligns the start.
+    buffer = torch.empty(numel + HUGE_PAGE, dtype=torch.uint8)
+    offset = -buffer.data_ptr() % HUGE_PAGE
+    tensor = buffer[offset : offset + numel]
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+        libc.madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+        libc.madvise(tensor.data_ptr(), numel - numel % HUGE_PAGE, _MADV_HUGEPAGE)
+    except (OSError, AttributeError, TypeError):  # no libc madvise: 4 KiB pages, same result
+        pass
+    return tensor.zero_()

@@ -36,7 +36,13 @@ class Learner:
 def build_training_env(
     cfg: EnvConfig, seed: int, device: torch.device | str = "cpu"
 ) -> ExplorationEnv:
-    return ExplorationEnv(cfg.exploration_config(), num_envs=cfg.num_envs, device=device, seed=seed)
+    return ExplorationEnv(
+        cfg.exploration_config(),
+        num_envs=cfg.num_envs,
+        device=device,
+        seed=seed,
+        backend=cfg.backend,
+    )
 
 
 def build_critic(cfg: CriticConfig, obs_dim: int, n_actions: int, n_agents: int) -> nn.Module:

@@ -14,6 +14,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 
 from mamecs.envs.config import ExplorationConfig
+from mamecs.envs.kernels import BACKENDS
 
 PRESETS = ("explore4", "explore16")
 
@@ -39,10 +40,12 @@ class EnvConfig:
     preset: str = "explore4"
     num_envs: int = 12  # the paper's 12 collection threads
     overrides: dict[str, Any] = field(default_factory=dict)  # keys of ExplorationConfig
+    backend: str = "auto"  # the step's code: auto (numba on a CPU), torch or numba
 
     def __post_init__(self) -> None:
         _need(self.preset in PRESETS, "env.preset", self.preset, f"must be one of {PRESETS}")
         _positive("env", self, "num_envs")
+        _need(self.backend in BACKENDS, "env.backend", self.backend, f"must be one of {BACKENDS}")
 
     def exploration_config(self) -> ExplorationConfig:
         return getattr(ExplorationConfig, self.preset)(**dict(self.overrides))
@@ -176,7 +179,7 @@ class TrainConfig:
     device: str = "cpu"
     total_frames: int = 2_160_000  # 3000 batches of 12 episodes: ~36k episodes
     resume: str | None = None  # a run directory to continue
-    threads: int = 0  # torch threads; 0 keeps torch's default
+    threads: int = 0  # torch's and the env kernels' threads; 0 keeps their defaults
 
     def __post_init__(self) -> None:
         _positive("", self, "total_frames")

@@ -26,6 +26,7 @@ from mamecs.allocator import tune_malloc
 from mamecs.builders import build_learner, build_training_env
 from mamecs.checkpoint import check_compatible, load_checkpoint, save_checkpoint
 from mamecs.configs import TrainConfig, register_configs
+from mamecs.envs import kernels
 from mamecs.evaluate import evaluate_policy
 from mamecs.metrics_log import MetricsLog
 
@@ -58,6 +59,7 @@ def train(cfg: TrainConfig, run_dir: str | Path) -> dict[str, Any]:
     plain_cfg = dataclasses.asdict(cfg)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+        kernels.set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
 

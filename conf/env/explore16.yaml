@@ -2,3 +2,4 @@
 preset: explore16
 num_envs: 12
 overrides: {}
+backend: auto  # the step's code: auto (numba on a CPU), torch, numba

@@ -21,7 +21,12 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
+
+from mamecs.allocator import zeros_on_huge_pages
+from mamecs.envs import kernels
+from mamecs.envs.kernels import resolve_backend
 
 DEFAULT_RESOLUTION = 256
 _WORD = 8  # cells per int64 word
@@ -64,6 +69,10 @@ class CoverageRaster:
     that first covered it (>= 1) otherwise. Bytes outside the map are never set.
     ``covered_cells`` [B] int64 is the running count of covered cells. Discs must be no
     larger than ``max_radius``; a disc reaching past the box covers only the cells inside it.
+
+    ``backend``: ``"torch"`` computes with whole-tensor ops (any device); ``"numba"`` with the
+    compiled loops of ``mamecs.envs.kernels`` (CPU only, same results); ``"auto"`` picks numba
+    on a CPU.
     """
 
     def __init__(
@@ -73,6 +82,7 @@ class CoverageRaster:
         box: Sequence[float] = (0.0, 0.0, 1.0, 1.0),
         max_radius: float = 0.05,
         device: torch.device | str = "cpu",
+        backend: str = "auto",
     ) -> None:
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs!r}")
@@ -84,10 +94,11 @@ class CoverageRaster:
         if not (max_radius > 0 and math.isfinite(max_radius)):
             raise ValueError(f"max_radius must be finite and > 0, got {max_radius!r}")
         self.num_envs = int(num_envs)
+        self.device = torch.device(device)
+        self.backend = resolve_backend(backend, self.device)
         self.resolution = g = int(resolution)
         self.box = (xmin, ymin, xmax, ymax)
         self.max_radius = float(max_radius)
-        self.device = torch.device(device)
         self.cell_width = (xmax - xmin) / g
         self.cell_height = (ymax - ymin) / g
         self.cell_area = self.cell_width * self.cell_height
@@ -101,9 +112,8 @@ class CoverageRaster:
         self.pad_rows, window_words = self._window(self.max_radius)
         self.row_stride = -(-g // _WORD) * _WORD
         self._words_per_env = (g + 2 * self.pad_rows) * self.row_stride // _WORD + window_words
-        self.cells = torch.zeros(
-            self.num_envs, self._words_per_env * _WORD, dtype=torch.uint8, device=self.device
-        )
+        row = self._words_per_env * _WORD
+        self.cells = zeros_on_huge_pages(self.num_envs * row, self.device).view(self.num_envs, row)
         self.covered_cells = torch.zeros(self.num_envs, dtype=torch.int64, device=self.device)
         # Cell-center heights of the padded rows, as a cell-by-cell rasteriser computes them;
         # rows off the map are infinitely far, so no disc has a run there.
@@ -148,6 +158,23 @@ class CoverageRaster:
         """
         b, n = centers.shape[:2]
         g, (xmin, ymin, _, _) = self.resolution, self.box
+        if self.backend == "numba" and centers.dtype == offsets.dtype == torch.float32:
+            p = offsets.numel()
+            out = torch.empty(b, n, p * p, dtype=torch.uint8)
+            kernels.known_around(
+                self.cells.numpy(),
+                centers.contiguous().numpy(),
+                offsets.contiguous().numpy(),
+                xmin,
+                ymin,
+                self.cell_width,
+                self.cell_height,
+                g,
+                self.pad_rows,
+                self.row_stride,
+                out.numpy(),
+            )
+            return out.view(torch.bool).view(b, n, p, p)
         col = ((centers[..., 0:1] + offsets - xmin) / self.cell_width).floor_()  # [B, N, P]
         row = ((centers[..., 1:2] + offsets - ymin) / self.cell_height).floor_()
         col_off = (col < 0) | (col >= g)
@@ -182,6 +209,8 @@ class CoverageRaster:
         b, n = centers.shape[:2]
         if n > _MAX_CLAIMS:
             raise ValueError(f"at most {_MAX_CLAIMS} discs per environment, got {n}")
+        if self.backend == "numba" and n <= kernels.MAX_DISCS:
+            return self._stamp_compiled(centers, active, radius)
         rows = self._disc_rows(centers, active, radius)
         before = self._read(rows)  # [B*N*R, W]
         fresh = rows.inside.bitwise_and_(_zero_bytes(before))
@@ -196,6 +225,41 @@ class CoverageRaster:
         seen_cells = rows.inside_count - fresh_count
         area = self.cell_area
         return (new_cells * area).to(centers.dtype), (seen_cells * area).to(centers.dtype)
+
+    def _stamp_compiled(
+        self, centers: torch.Tensor, active: torch.Tensor, radius: float
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``stamp`` through ``kernels.stamp_discs``, with ``_disc_rows``'s constants."""
+        self._check_discs(centers, active, radius)
+        b, n = centers.shape[:2]
+        g, pad, (xmin, ymin, _, _) = self.resolution, self.pad_rows, self.box
+        cw, ch = self.cell_width, self.cell_height
+        new_cells = np.empty((b, n))
+        seen_cells = np.empty((b, n))
+        kernels.stamp_discs(
+            self.cells.view(torch.int64).numpy().view(np.uint64),
+            self.covered_cells.numpy(),
+            centers.contiguous().numpy(),
+            active.contiguous().numpy(),
+            self._row_y.numpy(),
+            self._window(radius)[0],
+            self.row_stride,
+            pad - 1.5 - (ymin + radius) / ch,
+            1.0 / ch,
+            xmin / cw + 0.5,
+            1.0 / cw,
+            cw,
+            xmin,
+            radius * radius,
+            _HAIR,
+            g,
+            pad,
+            new_cells,
+            seen_cells,
+        )
+        area = self.cell_area
+        new_area = torch.from_numpy(new_cells).mul_(area).to(centers.dtype)
+        return new_area, torch.from_numpy(seen_cells).mul_(area).to(centers.dtype)
 
     def seen_area(self, centers: torch.Tensor, active: torch.Tensor, radius: float) -> torch.Tensor:
         """Area of each disc [B, N] already covered, without covering anything."""
@@ -269,13 +333,7 @@ class CoverageRaster:
             return per_disc.view(b, n)
         return surplus.index_copy_(0, which, per_disc).view(b, n)
 
-    def _disc_rows(self, centers: torch.Tensor, active: torch.Tensor, radius: float) -> _DiscRows:
-        """Each disc's rows: the run of cells whose center is inside, and the words to touch.
-
-        The inside test is ``(x_c - x)^2 + (y_c - y)^2 <= r^2`` in float64. A run's ends come
-        from the circle's equation, moved outward by a hair, then in by one cell where the
-        test says the end cell is outside.
-        """
+    def _check_discs(self, centers: torch.Tensor, active: torch.Tensor, radius: float) -> None:
         if centers.dim() != 3 or centers.shape[-1] != 2:
             raise ValueError(f"centers must have shape [B, N, 2], got {tuple(centers.shape)}")
         if active.shape != centers.shape[:2]:
@@ -284,6 +342,15 @@ class CoverageRaster:
             )
         if not (0 < radius <= self.max_radius):
             raise ValueError(f"radius must be in (0, max_radius={self.max_radius}], got {radius!r}")
+
+    def _disc_rows(self, centers: torch.Tensor, active: torch.Tensor, radius: float) -> _DiscRows:
+        """Each disc's rows: the run of cells whose center is inside, and the words to touch.
+
+        The inside test is ``(x_c - x)^2 + (y_c - y)^2 <= r^2`` in float64. A run's ends come
+        from the circle's equation, moved outward by a hair, then in by one cell where the
+        test says the end cell is outside.
+        """
+        self._check_discs(centers, active, radius)
         b, n = centers.shape[:2]
         g, pad, (xmin, ymin, _, _) = self.resolution, self.pad_rows, self.box
         cw, ch, r2 = self.cell_width, self.cell_height, radius * radius

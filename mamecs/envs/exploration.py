@@ -26,9 +26,11 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from mamecs.envs import kernels
 from mamecs.envs.config import DISCRETE_DIRECTIONS, ExplorationConfig
 from mamecs.envs.coverage import CoverageRaster
 from mamecs.envs.geometry import lens_area, repeated_coverage_reward
+from mamecs.envs.kernels import resolve_backend
 
 METRIC_KEYS = ("exploration_rate", "collisions", "obstacle_collisions", "new_area")
 
@@ -41,6 +43,10 @@ class ExplorationEnv(EnvBase):
         num_envs: environments simulated at once, the env's ``batch_size``.
         device: where every tensor lives.
         seed: seeds the env's own generator; None draws it from torch's global RNG.
+        backend: ``"torch"`` steps with whole-tensor torch ops (any device); ``"numba"`` with
+            the compiled per-environment loops of ``mamecs.envs.kernels`` (CPU only, several
+            times faster there, the same results up to float32 rounding in the contact
+            forces); ``"auto"`` picks numba on a CPU.
         **overrides: keys of ``ExplorationConfig`` to replace in ``config``.
     """
 
@@ -50,12 +56,14 @@ class ExplorationEnv(EnvBase):
         num_envs: int = 1,
         device: torch.device | str = "cpu",
         seed: int | None = None,
+        backend: str = "auto",
         **overrides: Any,
     ) -> None:
         if not (isinstance(num_envs, int) and num_envs >= 1):
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         self.config = cfg = ExplorationConfig.from_overrides(config, **overrides)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.backend = resolve_backend(backend, self.device)
         self.num_envs = num_envs
         self.n_agents = cfg.n_agents_max
         self.n_obstacles = cfg.obstacle_capacity
@@ -87,6 +95,7 @@ class ExplorationEnv(EnvBase):
             box=(0.0, 0.0, cfg.map_size, cfg.map_size),
             max_radius=max(cfg.exploration_radius, cfg.obstacle_radius),
             device=dev,
+            backend=self.backend,
         )
         self.pos = torch.zeros(b, n, 2, device=dev)
         self.vel = torch.zeros(b, n, 2, device=dev)
@@ -210,9 +219,12 @@ class ExplorationEnv(EnvBase):
             self._check_action(action)
         active, previous = self.active, self.pos
         force = self._action_force(action) * active[..., None]
-        force = force + self._contact_force()
-        wall_hit = self._integrate(force)
-        agent_hits, obstacle_hits = self._collisions()
+        if self.backend == "numba":
+            wall_hit, agent_hits, obstacle_hits = self._move_compiled(force)
+        else:
+            force = force + self._contact_force()
+            wall_hit = self._integrate(force)
+            agent_hits, obstacle_hits = self._collisions()
         hits = agent_hits + obstacle_hits + wall_hit  # per agent, [B, N]
 
         new_area, seen_area = self.raster.stamp(self.pos, active, cfg.exploration_radius)
@@ -331,6 +343,33 @@ class ExplorationEnv(EnvBase):
         obstacle_hits = ((dist < cfg.body_radius + cfg.obstacle_radius) & near).sum(-1).float()
         return agent_hits, obstacle_hits
 
+    def _move_compiled(self, action_force: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``_contact_force``, ``_integrate`` and ``_collisions`` in one compiled pass; returns
+        (wall_hit, agent_hits, obstacle_hits), [B, N] each."""
+        cfg, f32 = self.config, np.float32
+        self.pos, self.vel = self.pos.clone(), self.vel.clone()
+        hits = torch.empty(3, self.num_envs, self.n_agents)
+        kernels.advance_bodies(
+            self.pos.numpy(),
+            self.vel.numpy(),
+            self.active.numpy(),
+            action_force.contiguous().numpy(),
+            self.obstacles.numpy(),
+            self.obstacle_active.numpy(),
+            f32(cfg.contact_force),
+            f32(cfg.contact_margin),
+            f32(2 * cfg.body_radius),
+            f32(cfg.body_radius + cfg.obstacle_radius),
+            f32(1.0 - cfg.damping),
+            f32(cfg.mass),
+            f32(cfg.dt),
+            f32(cfg.max_speed),
+            f32(cfg.body_radius),
+            f32(cfg.map_size - cfg.body_radius),
+            *hits.numpy(),
+        )
+        return hits[0], hits[1], hits[2]
+
     def _agent_overlap(self) -> torch.Tensor:
         """S_inter read as the overlap with the other agents' current discs, [B, N]."""
         r = self.config.exploration_radius
@@ -429,6 +468,8 @@ class ExplorationEnv(EnvBase):
         """Each active agent's observation [B, N, D]; zeros for empty slots."""
         cfg = self.config
         b, n = self.num_envs, self.n_agents
+        if self.backend == "numba":
+            return self._observe_compiled()
         scale = cfg.map_size
         own = [
             self.pos / scale,
@@ -454,6 +495,38 @@ class ExplorationEnv(EnvBase):
         patch = self.raster.known_around(self.pos, self._patch_offsets).view(b, n, -1).float()
         obs = torch.cat([*own, trail, agents, obstacles, patch], -1)
         return obs * self.active[..., None]
+
+    def _observe_compiled(self) -> torch.Tensor:
+        cfg, raster, f32 = self.config, self.raster, np.float32
+        out = torch.empty(self.num_envs, self.n_agents, cfg.observation_dim)
+        kernels.observe(
+            self.pos.numpy(),
+            self.vel.numpy(),
+            self.age.numpy(),
+            self.step_count.numpy(),
+            self.trail.contiguous().numpy(),
+            self.active.numpy(),
+            self.obstacles.numpy(),
+            self.obstacle_active.numpy(),
+            raster.cells.numpy(),
+            self._patch_offsets.numpy(),
+            f32(cfg.map_size),
+            f32(cfg.max_speed),
+            cfg.lifetime,
+            cfg.max_steps,
+            f32(cfg.visual_range),
+            cfg.observed_agents,
+            cfg.observed_obstacles,
+            raster.box[0],
+            raster.box[1],
+            raster.cell_width,
+            raster.cell_height,
+            raster.resolution,
+            raster.pad_rows,
+            raster.row_stride,
+            out.numpy(),
+        )
+        return out
 
     def _nearest(
         self, rel: torch.Tensor, valid: torch.Tensor, k: int, extra: torch.Tensor | None = None

@@ -14,6 +14,9 @@ from mamecs.envs import ExplorationConfig, ExplorationEnv
 from mamecs.envs.geometry import union_area
 
 FAST = {"raster_resolution": 64}
+# The invariants hold for both implementations of the step (tests/envs/test_kernels.py
+# compares them with each other); the other tests use the default, numba on the CPU.
+BACKENDS = ["torch", "numba"]
 
 
 def random_actions(env: ExplorationEnv, gen: torch.Generator) -> torch.Tensor:
@@ -46,11 +49,12 @@ def play(env: ExplorationEnv, actions_fn, steps: int):
     return list(run(env, actions_fn, steps))[-1][1]
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("preset", ["explore4", "explore16"])
 @pytest.mark.parametrize("action_type", ["discrete", "continuous"])
-def test_specs_match_rollouts(preset, action_type):
+def test_specs_match_rollouts(preset, action_type, backend):
     config = getattr(ExplorationConfig, preset)(action_type=action_type, **FAST)
-    check_env_specs(ExplorationEnv(config, num_envs=3, seed=0))
+    check_env_specs(ExplorationEnv(config, num_envs=3, seed=0, backend=backend))
 
 
 seeds = st.integers(0, 2**31 - 1)
@@ -62,13 +66,14 @@ seeds = st.integers(0, 2**31 - 1)
     st.sampled_from(["explore4", "explore16"]),
     st.sampled_from(["discrete", "continuous"]),
     st.sampled_from([(60, 60), (30, 12)]),  # (max_steps, lifetime): departures mid-episode too
+    st.sampled_from(BACKENDS),
 )
-def test_episode_invariants(seed, preset, action_type, horizon):
+def test_episode_invariants(seed, preset, action_type, horizon, backend):
     max_steps, lifetime = horizon
     config = getattr(ExplorationConfig, preset)(
         action_type=action_type, max_steps=max_steps, lifetime=lifetime, **FAST
     )
-    env = ExplorationEnv(config, num_envs=3, seed=seed)
+    env = ExplorationEnv(config, num_envs=3, seed=seed, backend=backend)
     gen = torch.Generator().manual_seed(seed)
     low, high = config.body_radius, config.map_size - config.body_radius
     previous_rate = env.reset()["exploration_rate"]
@@ -93,8 +98,9 @@ def test_episode_invariants(seed, preset, action_type, horizon):
         assert (after["agents", "done"].squeeze(-1) == done[:, None]).all()
 
 
-def test_agent_gains_add_up_to_the_growth_of_the_explored_area():
-    env = ExplorationEnv(ExplorationConfig.explore16(), num_envs=4, seed=3)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_agent_gains_add_up_to_the_growth_of_the_explored_area(backend):
+    env = ExplorationEnv(ExplorationConfig.explore16(), num_envs=4, seed=3, backend=backend)
     gen = torch.Generator().manual_seed(3)
     m, _ = env.config.obstacle_stage()
     area = env.config.map_size**2
@@ -175,8 +181,9 @@ def test_same_seed_same_rollout_and_different_seed_differs():
     assert not torch.equal(rollout(7), rollout(8))
 
 
-def test_partial_reset_leaves_the_other_environments_untouched():
-    env = ExplorationEnv(ExplorationConfig.explore16(**FAST), num_envs=3, seed=2)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_partial_reset_leaves_the_other_environments_untouched(backend):
+    env = ExplorationEnv(ExplorationConfig.explore16(**FAST), num_envs=3, seed=2, backend=backend)
     gen = torch.Generator().manual_seed(2)
     out = play(env, lambda e: random_actions(e, gen), 10)
     kept = {k: v.clone() for k, v in vars(env).items() if isinstance(v, torch.Tensor)}
@@ -194,8 +201,10 @@ def test_partial_reset_leaves_the_other_environments_untouched():
     assert torch.equal(fresh["agents", "observation"][[0, 2]], out["agents", "observation"][[0, 2]])
 
 
-def test_collision_rules():
-    env = ExplorationEnv(ExplorationConfig.explore4(contact_force=0.0, **FAST), num_envs=1, seed=0)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_collision_rules(backend):
+    config = ExplorationConfig.explore4(contact_force=0.0, **FAST)
+    env = ExplorationEnv(config, num_envs=1, seed=0, backend=backend)
     td = env.reset()
     r = env.config.body_radius
     # A pair of agents 1.9 r apart, an agent 1.5 r from an obstacle, one touching the top wall.
@@ -210,7 +219,7 @@ def test_collision_rules():
     reward = out["agents", "reward"][0, :, 0] - out["agents", "info_gain"][0, :, 0]
     # Each agent collided once: F(S_inter) <= r2 = 3, plus r_coll = -10.
     assert (reward <= 3.0 + env.config.collision_reward + 1e-5).all()
-    apart = ExplorationEnv(ExplorationConfig.explore4(**FAST), num_envs=1, seed=0)
+    apart = ExplorationEnv(ExplorationConfig.explore4(**FAST), num_envs=1, seed=0, backend=backend)
     td = apart.reset()
     apart.pos[0] = torch.tensor([[0.3, 0.3], [0.3 + 2.01 * r, 0.3], [0.6, 0.6], [0.7, 0.7]])
     apart.obstacle_active.zero_()
@@ -218,8 +227,9 @@ def test_collision_rules():
     assert float(out["collisions"][0]) == 0
 
 
-def test_exploration_rate_matches_the_exact_union_of_discs_and_obstacles():
-    env = ExplorationEnv(ExplorationConfig.explore16(), num_envs=2, seed=11)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_exploration_rate_matches_the_exact_union_of_discs_and_obstacles(backend):
+    env = ExplorationEnv(ExplorationConfig.explore16(), num_envs=2, seed=11, backend=backend)
     gen = torch.Generator().manual_seed(11)
     out = play(env, lambda e: random_actions(e, gen), env.config.max_steps)
     r, ro = env.config.exploration_radius, env.config.obstacle_radius

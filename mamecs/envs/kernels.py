@@ -1,0 +1,519 @@
+"""Compiled CPU kernels of the simulator's hot path (numba), one loop per environment.
+
+On a CPU, a step written as whole-tensor torch ops makes a temporary of every intermediate
+(each several MB at 1024 environments) and spends its time moving them through memory. These
+kernels compute the same quantities with one pass per environment and no temporaries, the
+environments split across threads. Each kernel is the counterpart of torch code that stays the
+reference, and the code used on other devices; ``tests/envs/test_kernels.py`` checks each pair
+on the same inputs:
+
+* ``stamp_discs`` <-> ``CoverageRaster.stamp``: the same cells, counts and seen areas, and new
+  areas equal up to the order of a float64 sum;
+* ``known_around`` <-> ``CoverageRaster.known_around``: equal;
+* ``advance_bodies`` <-> ``ExplorationEnv._contact_force``, ``_integrate``, ``_collisions``;
+* ``observe`` <-> ``ExplorationEnv._observe``.
+
+The arithmetic follows the torch code's order and precision (float64 for the raster's inside
+test, float32 for the bodies), so the raster agrees bit for bit. Physics agrees to float32
+rounding only: torch's vectorised ``norm`` and ``softplus`` round differently from libm, and
+the stiff contact forces amplify those differences over an episode, so the two backends'
+trajectories part while their statistics agree.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+import torch
+from numba import njit, prange
+
+# Byte-lane constants of a uint64 word holding 8 cells.
+_ALL = np.uint64(0xFFFFFFFFFFFFFFFF)
+_LOW7 = np.uint64(0x7F7F7F7F7F7F7F7F)
+_HIGH = np.uint64(0x8080808080808080)
+_ONES = np.uint64(0x0101010101010101)
+_U8 = np.uint64(8)
+_U7 = np.uint64(7)
+_U56 = np.uint64(56)
+# A cell claimed during a stamp carries this flag beside its claim count; the count must
+# stay below it, so a stamp of more discs per environment takes the torch path.
+CLAIM_FLAG = 0x80
+MAX_DISCS = CLAIM_FLAG - 2
+BACKENDS = ("auto", "torch", "numba")
+
+
+def resolve_backend(backend: str, device: torch.device) -> str:
+    """``"numba"`` or ``"torch"``: what ``backend`` means on ``device`` (auto: numba on a CPU)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        return "numba" if device.type == "cpu" else "torch"
+    if backend == "numba" and device.type != "cpu":
+        raise ValueError(f"backend='numba' runs on the CPU only, got device {device}")
+    return backend
+
+
+def set_threads(threads: int) -> None:
+    """Uses ``threads`` threads in the kernels (numba's pool, apart from torch's)."""
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _run(x, y, row_y, column, inv_cw, cw, xmin, r2, hair, g):
+    """First and last column of the cells of one grid row inside the disc; (1, 0) if none.
+
+    ``CoverageRaster._disc_rows`` for one row: the ends from the circle's equation, moved out
+    by a hair, then in by one where the end cell's center fails the inside test.
+    """
+    dy2 = (row_y - y) * (row_y - y)
+    if not dy2 < r2:  # also the padding rows, whose height is infinite
+        return 1, 0
+    half = math.sqrt(r2 - dy2) * inv_cw
+    lo = np.ceil((column - hair) - half)
+    t = (lo + 0.5) * cw + xmin - x
+    if t * t + dy2 - r2 > 0.0:
+        lo += 1.0
+    neg_hi = np.ceil((-column - hair) - half)
+    t = (-neg_hi + 0.5) * cw + xmin - x
+    if t * t + dy2 - r2 > 0.0:
+        neg_hi += 1.0
+    return int(max(lo, 0.0)), int(min(-neg_hi, g - 1.0))
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _byte_mask(first_byte, last_byte):
+    """A word with 0xFF in bytes first_byte..last_byte (0 <= first <= last <= 7)."""
+    return (_ALL << (_U8 * np.uint64(first_byte))) & (_ALL >> (_U8 * np.uint64(7 - last_byte)))
+
+
+@njit(parallel=True, boundscheck=False, cache=True)
+def stamp_discs(
+    words,
+    covered,
+    centers,
+    active,
+    row_y,
+    n_rows,
+    row_stride,
+    first_shift,
+    inv_ch,
+    col_shift,
+    inv_cw,
+    cw,
+    xmin,
+    r2,
+    hair,
+    g,
+    pad,
+    new_cells,
+    seen_cells,
+):
+    """``CoverageRaster.stamp`` on the raster's words [B, words] uint64; writes the cells each
+    disc [B, N] covers first (a cell claimed by k discs counts 1/k to each) and had seen.
+
+    A run's words are read and written whole: a word whose run bytes are all covered is left
+    alone, and in the others every uncovered or just-claimed byte takes one more claim and the
+    claim flag. Discs that share a cell are rare (the bodies repel), so their 1/k shares are
+    only worked out, byte by byte, in an environment where one was seen. The flags are then
+    cleared, leaving each newly covered cell holding its number of claims.
+    """
+    b, n = active.shape
+    chunks = min(b, 64)  # a scratch list per chunk of environments, not per environment
+    width = (int(2.0 * math.sqrt(r2) * inv_cw) + 3) // 8 + 2  # words a run can touch
+    for chunk in prange(chunks):
+        claimed = np.empty(n * n_rows * width, np.int64)
+        for e in range(chunk * b // chunks, (chunk + 1) * b // chunks):
+            env = words[e]
+            n_claimed = 0
+            shared = False
+            for d in range(n):
+                new_cells[e, d] = 0.0
+                seen_cells[e, d] = 0.0
+                if not active[e, d]:
+                    continue
+                x = np.float64(centers[e, d, 0])
+                y = np.float64(centers[e, d, 1])
+                first = int(min(max(np.ceil(y * inv_ch + first_shift), 0.0), g + pad))
+                column = x * inv_cw - col_shift
+                inside = 0
+                fresh = np.uint64(0)
+                for r in range(first, first + n_rows):
+                    lo, hi = _run(x, y, row_y[r], column, inv_cw, cw, xmin, r2, hair, g)
+                    if hi < lo:
+                        continue
+                    inside += hi - lo + 1
+                    start, stop = r * row_stride + lo, r * row_stride + hi
+                    for w in range(start >> 3, (stop >> 3) + 1):
+                        run = _byte_mask(max(start - 8 * w, 0), min(stop - 8 * w, 7))
+                        v = env[w]
+                        uncovered = ~(((v & _LOW7) + _LOW7) | v | _LOW7)  # 0x80 where 0
+                        claim = (uncovered | v) & _HIGH & run
+                        if claim == 0:
+                            continue
+                        if v & _HIGH & run:
+                            shared = True
+                        ones = claim >> _U7
+                        fresh += (ones * _ONES) >> _U56
+                        env[w] = (v | claim) + ones
+                        claimed[n_claimed] = w
+                        n_claimed += 1
+                new_cells[e, d] = np.float64(fresh)
+                seen_cells[e, d] = np.float64(inside) - np.float64(fresh)
+            if shared:
+                _share_claims(
+                    env.view(np.uint8),
+                    centers[e],
+                    active[e],
+                    row_y,
+                    n_rows,
+                    row_stride,
+                    first_shift,
+                    inv_ch,
+                    col_shift,
+                    inv_cw,
+                    cw,
+                    xmin,
+                    r2,
+                    hair,
+                    g,
+                    pad,
+                    new_cells[e],
+                )
+            total = 0.0
+            for d in range(n):
+                total += new_cells[e, d]
+            for i in range(n_claimed):
+                env[claimed[i]] &= ~_HIGH
+            covered[e] += np.int64(round(total))
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _share_claims(
+    cells,
+    centers,
+    active,
+    row_y,
+    n_rows,
+    row_stride,
+    first_shift,
+    inv_ch,
+    col_shift,
+    inv_cw,
+    cw,
+    xmin,
+    r2,
+    hair,
+    g,
+    pad,
+    new_cells,
+):
+    """Takes from each disc [N] of one environment the surplus 1 - 1/k of every cell that k
+    discs claimed in this stamp (flagged bytes hold 0x80 + k)."""
+    for d in range(active.shape[0]):
+        if not active[d]:
+            continue
+        x = np.float64(centers[d, 0])
+        y = np.float64(centers[d, 1])
+        first = int(min(max(np.ceil(y * inv_ch + first_shift), 0.0), g + pad))
+        column = x * inv_cw - col_shift
+        surplus = 0.0
+        for r in range(first, first + n_rows):
+            lo, hi = _run(x, y, row_y[r], column, inv_cw, cw, xmin, r2, hair, g)
+            for c in range(r * row_stride + lo, r * row_stride + hi + 1):
+                v = cells[c]
+                if v > CLAIM_FLAG + 1:
+                    surplus += 1.0 - 1.0 / (v - CLAIM_FLAG)
+        new_cells[d] -= surplus
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _cell(center, offset, origin, width, g):
+    """The grid index along one axis of the point ``center + offset`` (float32 arithmetic,
+    as ``CoverageRaster.known_around``), or -1 off the map."""
+    index = np.floor((center + offset - origin) / width)
+    return -1 if (index < 0 or index >= g) else int(index)
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _patch(env, cx, cy, offsets, x0, y0, fcw, fch, g, pad, row_stride, cols, out, at):
+    """Writes into ``out[at : at + P * P]`` 1 where the patch point is known (covered or off
+    the map), else 0; ``cols`` [P] is scratch."""
+    p = offsets.shape[0]
+    for j in range(p):
+        cols[j] = _cell(cx, offsets[j], x0, fcw, g)
+    for i in range(p):
+        row = _cell(cy, offsets[i], y0, fch, g)
+        base = (row + pad) * row_stride
+        for j in range(p):
+            known = row < 0 or cols[j] < 0 or env[base + cols[j]] != 0
+            out[at + i * p + j] = 1 if known else 0
+
+
+@njit(parallel=True, boundscheck=False, cache=True)
+def known_around(cells, centers, offsets, xmin, ymin, cw, ch, g, pad, row_stride, out):
+    """``CoverageRaster.known_around`` into ``out`` [B, N, P * P] uint8: whether the point
+    ``center + (offsets[j], offsets[i])`` lies in a covered cell or off the map."""
+    b, n = centers.shape[:2]
+    x0, y0, fcw, fch = np.float32(xmin), np.float32(ymin), np.float32(cw), np.float32(ch)
+    for e in prange(b):
+        cols = np.empty(offsets.shape[0], np.int64)
+        for a in range(n):
+            _patch(
+                cells[e],
+                centers[e, a, 0],
+                centers[e, a, 1],
+                offsets,
+                x0,
+                y0,
+                fcw,
+                fch,
+                g,
+                pad,
+                row_stride,
+                cols,
+                out[e, a],
+                0,
+            )
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _push(dx, dy, dist_min, strength, margin):
+    """MPE's soft contact force on a body at offset (dx, dy) from another, as in
+    ``ExplorationEnv._contact_force``: strength * margin * softplus(-(d - d_min) / margin) / d."""
+    dist = max(np.float32(math.sqrt(np.float64(dx) * dx + np.float64(dy) * dy)), np.float32(1e-9))
+    z = -(dist - dist_min) / margin
+    # torch's softplus, log1p(exp(z)) below its threshold 20. Far apart (z < -104) exp(z) is
+    # below float32's smallest number, so the force is 0 without calling exp; below -15,
+    # log1p(y) = y within float32 rounding.
+    if z < np.float32(-104.0):
+        return np.float32(0.0), np.float32(0.0)
+    if z > np.float32(20.0):
+        soft = z
+    elif z < np.float32(-15.0):
+        soft = np.float32(math.exp(z))
+    else:
+        soft = np.float32(math.log1p(math.exp(z)))
+    scale = strength * (margin * soft) / dist
+    return scale * dx, scale * dy
+
+
+@njit(parallel=True, boundscheck=False, cache=True)
+def advance_bodies(
+    pos,
+    vel,
+    active,
+    action_force,
+    obstacles,
+    obstacle_active,
+    strength,
+    margin,
+    agent_gap,
+    obstacle_gap,
+    keep,
+    mass,
+    dt,
+    max_speed,
+    low,
+    high,
+    wall_hit,
+    agent_hits,
+    obstacle_hits,
+):
+    """``ExplorationEnv``'s physics in place on ``pos``, ``vel`` [B, N, 2] float32: contact
+    forces (when ``strength`` > 0), integration with the speed cap and walls, then the
+    collision counts [B, N] at the new positions (as ``_contact_force``, ``_integrate`` and
+    ``_collisions``). ``action_force`` [B, N, 2] is the actions' force, already masked.
+
+    Every constant is a float32, rounded from the float64 value that torch would round: the
+    bodies touch at ``agent_gap`` / ``obstacle_gap``, ``keep`` is 1 - damping, and the walls
+    are at ``low`` and ``high``.
+    """
+    b, n = active.shape
+    f32 = np.float32
+    for e in prange(b):
+        fx = np.zeros(n, np.float32)
+        fy = np.zeros(n, np.float32)
+        if strength > 0:
+            for i in range(n):
+                if not active[e, i]:
+                    continue
+                sx, sy = f32(0.0), f32(0.0)
+                for j in range(n):
+                    if j != i and active[e, j]:
+                        px, py = _push(
+                            pos[e, i, 0] - pos[e, j, 0],
+                            pos[e, i, 1] - pos[e, j, 1],
+                            agent_gap,
+                            strength,
+                            margin,
+                        )
+                        sx += px
+                        sy += py
+                ox, oy = f32(0.0), f32(0.0)
+                for j in range(obstacles.shape[1]):
+                    if obstacle_active[e, j]:
+                        px, py = _push(
+                            pos[e, i, 0] - obstacles[e, j, 0],
+                            pos[e, i, 1] - obstacles[e, j, 1],
+                            obstacle_gap,
+                            strength,
+                            margin,
+                        )
+                        ox += px
+                        oy += py
+                fx[i], fy[i] = sx + ox, sy + oy
+        for i in range(n):
+            wall_hit[e, i] = 0.0
+            if not active[e, i]:
+                vel[e, i, 0] = 0.0
+                vel[e, i, 1] = 0.0
+                continue
+            vx = vel[e, i, 0] * keep + (action_force[e, i, 0] + fx[i]) / mass * dt
+            vy = vel[e, i, 1] * keep + (action_force[e, i, 1] + fy[i]) / mass * dt
+            speed = f32(math.sqrt(np.float64(vx) * vx + np.float64(vy) * vy))
+            cap = max_speed / max(speed, max_speed)
+            vx, vy = vx * cap, vy * cap
+            mx, my = pos[e, i, 0] + vx * dt, pos[e, i, 1] + vy * dt
+            out_x, out_y = (mx <= low) or (mx >= high), (my <= low) or (my >= high)
+            pos[e, i, 0] = min(max(mx, low), high)
+            pos[e, i, 1] = min(max(my, low), high)
+            vel[e, i, 0] = f32(0.0) if out_x else vx
+            vel[e, i, 1] = f32(0.0) if out_y else vy
+            wall_hit[e, i] = 1.0 if (out_x or out_y) else 0.0
+        for i in range(n):
+            agent_hits[e, i] = 0.0
+            obstacle_hits[e, i] = 0.0
+            if not active[e, i]:
+                continue
+            for j in range(n):
+                if j != i and active[e, j]:
+                    dx, dy = pos[e, i, 0] - pos[e, j, 0], pos[e, i, 1] - pos[e, j, 1]
+                    if f32(math.sqrt(np.float64(dx) * dx + np.float64(dy) * dy)) < agent_gap:
+                        agent_hits[e, i] += 1.0
+            for j in range(obstacles.shape[1]):
+                if obstacle_active[e, j]:
+                    dx, dy = pos[e, i, 0] - obstacles[e, j, 0], pos[e, i, 1] - obstacles[e, j, 1]
+                    if f32(math.sqrt(np.float64(dx) * dx + np.float64(dy) * dy)) < obstacle_gap:
+                        obstacle_hits[e, i] += 1.0
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _nearest(rx, ry, valid, k, visual_range, order, dists):
+    """Fills ``order[:k]`` with the indices of the k nearest valid entities within visual
+    range, nearest first (as ``ExplorationEnv._nearest``'s topk), -1 past the last; returns
+    how many there are. ``rx``, ``ry`` [M] are offsets from the observer, ``dists`` scratch."""
+    kept = 0
+    for j in range(rx.shape[0]):
+        if not valid[j] or k == 0:
+            continue
+        d = np.float32(math.sqrt(np.float64(rx[j]) * rx[j] + np.float64(ry[j]) * ry[j]))
+        if not d <= visual_range or (kept == k and d >= dists[k - 1]):
+            continue
+        at = kept if kept < k else k - 1  # a full list drops its farthest
+        kept = min(kept + 1, k)
+        while at > 0 and dists[at - 1] > d:
+            dists[at], order[at] = dists[at - 1], order[at - 1]
+            at -= 1
+        dists[at], order[at] = d, j
+    for slot in range(kept, k):
+        order[slot] = -1
+    return kept
+
+
+@njit(parallel=True, boundscheck=False, cache=True)
+def observe(
+    pos,
+    vel,
+    age,
+    step_count,
+    trail,
+    active,
+    obstacles,
+    obstacle_active,
+    cells,
+    offsets,
+    scale,
+    max_speed,
+    lifetime,
+    max_steps,
+    visual_range,
+    k_agents,
+    k_obstacles,
+    xmin,
+    ymin,
+    cw,
+    ch,
+    g,
+    pad,
+    row_stride,
+    out,
+):
+    """``ExplorationEnv._observe`` into ``out`` [B, N, D] float32: own state, trail, the k
+    nearest agents and obstacles in range, the known-map patch; zeros for empty slots."""
+    b, n = active.shape
+    f32 = np.float32
+    x0, y0, fcw, fch = f32(xmin), f32(ymin), f32(cw), f32(ch)
+    n_obstacles, length, p = obstacles.shape[1], trail.shape[2], offsets.shape[0]
+    patch_cells = p * p
+    others = max(n, n_obstacles)
+    for e in prange(b):
+        rx, ry = np.empty(others, np.float32), np.empty(others, np.float32)
+        valid = np.empty(others, np.bool_)
+        order = np.empty(max(k_agents, k_obstacles, 1), np.int64)
+        dists = np.empty(max(k_agents, k_obstacles, 1), np.float32)
+        cols = np.empty(p, np.int64)
+        patch = np.empty(patch_cells, np.uint8)
+        for i in range(n):
+            row = out[e, i]
+            if not active[e, i]:
+                row[:] = 0.0
+                continue
+            px, py = pos[e, i, 0], pos[e, i, 1]
+            row[0], row[1] = px / scale, py / scale
+            row[2], row[3] = vel[e, i, 0] / max_speed, vel[e, i, 1] / max_speed
+            row[4] = f32(lifetime - age[e, i]) / f32(lifetime)
+            row[5] = f32(max_steps - step_count[e]) / f32(max_steps)
+            at = 6
+            for t in range(length):
+                row[at] = (trail[e, i, t, 0] - px) / scale
+                row[at + 1] = (trail[e, i, t, 1] - py) / scale
+                at += 2
+            for j in range(n):
+                rx[j], ry[j] = pos[e, j, 0] - px, pos[e, j, 1] - py
+                valid[j] = active[e, j] and j != i
+            _nearest(rx[:n], ry[:n], valid[:n], k_agents, visual_range, order, dists)
+            for slot in range(k_agents):
+                j = order[slot]
+                if j < 0:
+                    row[at : at + 5] = 0.0
+                else:
+                    row[at], row[at + 1] = rx[j] / visual_range, ry[j] / visual_range
+                    row[at + 2] = (vel[e, j, 0] - vel[e, i, 0]) / max_speed
+                    row[at + 3] = (vel[e, j, 1] - vel[e, i, 1]) / max_speed
+                    row[at + 4] = 1.0
+                at += 5
+            for j in range(n_obstacles):
+                rx[j], ry[j] = obstacles[e, j, 0] - px, obstacles[e, j, 1] - py
+                valid[j] = obstacle_active[e, j]
+            _nearest(
+                rx[:n_obstacles],
+                ry[:n_obstacles],
+                valid[:n_obstacles],
+                k_obstacles,
+                visual_range,
+                order,
+                dists,
+            )
+            for slot in range(k_obstacles):
+                j = order[slot]
+                if j < 0:
+                    row[at : at + 3] = 0.0
+                else:
+                    row[at], row[at + 1] = rx[j] / visual_range, ry[j] / visual_range
+                    row[at + 2] = 1.0
+                at += 3
+            _patch(cells[e], px, py, offsets, x0, y0, fcw, fch, g, pad, row_stride, cols, patch, 0)
+            for c in range(patch_cells):
+                row[at + c] = patch[c]
