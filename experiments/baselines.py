@@ -52,6 +52,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "many and small: on a shared or busy machine, two threads can run many times slower.",
     )
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--backend", default="auto", choices=["auto", "torch", "numba"], help="the env step's code"
+    )
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.num_envs < 1:
         parser.error("--episodes and --num-envs must be >= 1")
@@ -93,7 +96,9 @@ def run_pair(preset: str, policy_name: str, args: argparse.Namespace, progress) 
         overrides["raster_resolution"] = args.raster_resolution
     config = getattr(ExplorationConfig, preset)(**overrides)
     num_envs = min(args.num_envs, args.episodes)
-    env = ExplorationEnv(config, num_envs=num_envs, device=args.device, seed=args.seed)
+    env = ExplorationEnv(
+        config, num_envs=num_envs, device=args.device, seed=args.seed, backend=args.backend
+    )
     policy = RandomPolicy(env, seed=args.seed) if policy_name == "random" else FrontierPolicy(env)
     start = time.perf_counter()
     chunks: dict[str, list[torch.Tensor]] = {key: [] for key in METRICS}

@@ -81,8 +81,11 @@ def area_table(sizes: list[int], repeats: int) -> None:
 def resolution_table(resolutions: list[int], seeds: int) -> None:
     """Exploration-rate error of the raster on 16-agent, 60-step random walks (960 discs)."""
     print(f"\n## Raster resolution: exploration-rate error over {seeds} random walks of 960 discs")
-    print("| G | max error (pp) | mean error (pp) | stamp 1024 envs x 16 discs (ms) |")
-    print("|---|---|---|---|")
+    print(
+        "| G | max error (pp) | mean error (pp) | stamp 1024 envs x 16 discs, torch (ms) "
+        "| numba (ms) |"
+    )
+    print("|---|---|---|---|---|")
     walks = []
     for seed in range(seeds):
         gen = torch.Generator().manual_seed(seed)
@@ -102,12 +105,15 @@ def resolution_table(resolutions: list[int], seeds: int) -> None:
             for step in walk:
                 raster.stamp(step[None], active, RADIUS)
             errors.append(abs(float(raster.exploration_rate) - area) * 100)
-        big = CoverageRaster(1024, g)
         centers = torch.rand(1024, 16, 2)
         every = torch.ones(1024, 16, dtype=torch.bool)
-        big.stamp(centers, every, RADIUS)
-        t_stamp, _ = best_time(lambda b=big, c=centers, a=every: b.stamp(c, a, RADIUS), 3)
-        print(f"| {g} | {max(errors):.4f} | {np.mean(errors):.4f} | {t_stamp * 1e3:.1f} |")
+        stamp_ms = []
+        for backend in ("torch", "numba"):  # the two implementations of CoverageRaster.stamp
+            big = CoverageRaster(1024, g, backend=backend)
+            big.stamp(centers, every, RADIUS)
+            t_stamp, _ = best_time(lambda b=big, c=centers, a=every: b.stamp(c, a, RADIUS), 3)
+            stamp_ms.append(f"{t_stamp * 1e3:.1f}")
+        print(f"| {g} | {max(errors):.4f} | {np.mean(errors):.4f} | {' | '.join(stamp_ms)} |")
 
 
 def tree_table(sizes: list[int], repeats: int) -> None:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import os
 import sys
 
@@ -58,14 +59,25 @@ def zeros_on_huge_pages(numel: int, device: torch.device) -> torch.Tensor:
     """A zeroed uint8 tensor [numel], on transparent huge pages where possible (CPU, Linux)."""
     if device.type != "cpu" or numel < 2 * HUGE_PAGE or not sys.platform.startswith("linux"):
         return torch.zeros(numel, dtype=torch.uint8, device=device)
-    # Untouched pages of a fresh mapping take the advice; the spare page aligns the start.
+    # The advice only applies to pages not touched yet: those of a fresh mapping, which glibc
+    # makes for a buffer this large (above its mmap threshold, 32 MiB after tune_malloc);
+    # a smaller one from the heap may stay on 4 KiB pages. The spare page aligns the start.
     buffer = torch.empty(numel + HUGE_PAGE, dtype=torch.uint8)
     offset = -buffer.data_ptr() % HUGE_PAGE
     tensor = buffer[offset : offset + numel]
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-        libc.madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-        libc.madvise(tensor.data_ptr(), numel - numel % HUGE_PAGE, _MADV_HUGEPAGE)
-    except (OSError, AttributeError, TypeError):  # no libc madvise: 4 KiB pages, same result
-        pass
+    madvise = _madvise()
+    if madvise is not None:  # without it: 4 KiB pages, the same result
+        madvise(tensor.data_ptr(), numel - numel % HUGE_PAGE, _MADV_HUGEPAGE)
     return tensor.zero_()
+
+
+@functools.cache
+def _madvise():
+    name = ctypes.util.find_library("c")
+    try:
+        madvise = ctypes.CDLL(name).madvise
+    except (OSError, AttributeError, TypeError):
+        return None
+    madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    madvise.restype = ctypes.c_int
+    return madvise

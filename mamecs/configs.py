@@ -203,9 +203,11 @@ class EvalConfig:
     seed: int = 2_000_003
     num_envs: int = 100
     device: str = "cpu"
+    backend: str = "auto"  # the env step's code, as env.backend
 
     def __post_init__(self) -> None:
         _positive("", self, "episodes", "num_envs")
+        _need(self.backend in BACKENDS, "backend", self.backend, f"must be one of {BACKENDS}")
 
 
 def register_configs() -> None:

@@ -41,13 +41,16 @@ def evaluate_policy(
     seed: int,
     device: torch.device | str = "cpu",
     num_envs: int | None = None,
+    backend: str = "auto",
 ) -> dict[str, float]:
     """Greedy (deterministic) episodes of ``actor``; flat means for logging.
 
     The evaluation env is built anew with its own ``seed``, so every evaluation of a run sees
     the same out-of-sample episodes and none of the training ones.
     """
-    env = ExplorationEnv(config, num_envs=num_envs or min(episodes, 100), device=device, seed=seed)
+    env = ExplorationEnv(
+        config, num_envs=num_envs or min(episodes, 100), device=device, seed=seed, backend=backend
+    )
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         summary = summarize(run_episodes(env, actor, episodes))
     flat = {key: summary[key]["mean"] for key in SUMMARY_KEYS}
@@ -62,12 +65,15 @@ def evaluate_checkpoint(
     seed: int = 2_000_003,
     num_envs: int = 100,
     device: str = "cpu",
+    backend: str = "auto",
 ) -> dict[str, Any]:
     """Loads a checkpoint safely and evaluates its greedy policy; the full summary."""
     from mamecs.builders import learner_from_checkpoint
 
     learner, config = learner_from_checkpoint(checkpoint, device=device)
-    env = ExplorationEnv(config, num_envs=min(num_envs, episodes), device=device, seed=seed)
+    env = ExplorationEnv(
+        config, num_envs=min(num_envs, episodes), device=device, seed=seed, backend=backend
+    )
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         summary = summarize(run_episodes(env, learner.actor, episodes))
     summary["checkpoint"] = str(checkpoint)
@@ -80,7 +86,12 @@ def main(cfg: DictConfig) -> None:
     args = OmegaConf.to_object(cfg)
     tune_malloc()
     summary = evaluate_checkpoint(
-        args.checkpoint, args.episodes, seed=args.seed, num_envs=args.num_envs, device=args.device
+        args.checkpoint,
+        args.episodes,
+        seed=args.seed,
+        num_envs=args.num_envs,
+        device=args.device,
+        backend=args.backend,
     )
     text = json.dumps(summary, indent=2)
     if args.output:

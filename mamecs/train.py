@@ -165,7 +165,12 @@ def train(cfg: TrainConfig, run_dir: str | Path) -> dict[str, Any]:
         row: dict[str, Any] = {}
         if frames >= next_eval or frames >= cfg.total_frames:
             last_eval = evaluate_policy(
-                actor, env.config, cfg.evaluation.episodes, seed=cfg.evaluation.seed, device=device
+                actor,
+                env.config,
+                cfg.evaluation.episodes,
+                seed=cfg.evaluation.seed,
+                device=device,
+                backend=cfg.env.backend,
             )
             row.update({f"eval/{k}": v for k, v in last_eval.items()})
             next_eval += cfg.evaluation.interval_frames

@@ -127,6 +127,7 @@ class CoverageRaster:
         env = torch.arange(self.num_envs, device=self.device)
         self._env_words = env[:, None, None] * self._words_per_env  # [B, 1, 1]
         self._layouts: dict[float, _Layout] = {}
+        self._large_counts = False  # some cell may hold more claims than the compiled stamp's
 
     # ------------------------------------------------------------------ queries
     @property
@@ -163,8 +164,8 @@ class CoverageRaster:
             out = torch.empty(b, n, p * p, dtype=torch.uint8)
             kernels.known_around(
                 self.cells.numpy(),
-                centers.contiguous().numpy(),
-                offsets.contiguous().numpy(),
+                centers.detach().contiguous().numpy(),
+                offsets.detach().contiguous().numpy(),
                 xmin,
                 ymin,
                 self.cell_width,
@@ -191,6 +192,7 @@ class CoverageRaster:
         if mask is None:
             self.cells.zero_()
             self.covered_cells.zero_()
+            self._large_counts = False
             return
         mask = mask.to(device=self.device, dtype=torch.bool).reshape(self.num_envs)
         self.cells.masked_fill_(mask[:, None], 0)
@@ -209,8 +211,11 @@ class CoverageRaster:
         b, n = centers.shape[:2]
         if n > _MAX_CLAIMS:
             raise ValueError(f"at most {_MAX_CLAIMS} discs per environment, got {n}")
-        if self.backend == "numba" and n <= kernels.MAX_DISCS:
+        if self.backend == "numba" and n <= kernels.MAX_DISCS and not self._large_counts:
             return self._stamp_compiled(centers, active, radius)
+        # The compiled stamp flags this call's claims in the count byte, so it needs every
+        # stored count below the flag: after a stamp of more discs, the torch path stays.
+        self._large_counts |= n > kernels.MAX_DISCS
         rows = self._disc_rows(centers, active, radius)
         before = self._read(rows)  # [B*N*R, W]
         fresh = rows.inside.bitwise_and_(_zero_bytes(before))
@@ -231,6 +236,10 @@ class CoverageRaster:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``stamp`` through ``kernels.stamp_discs``, with ``_disc_rows``'s constants."""
         self._check_discs(centers, active, radius)
+        centers, active = centers.detach(), active.detach()
+        if not bool(torch.isfinite(centers).all(-1).logical_or_(~active).all()):
+            bad = centers[active & ~torch.isfinite(centers).all(-1)][:4].tolist()
+            raise ValueError(f"active disc centers must be finite, got {bad}")
         b, n = centers.shape[:2]
         g, pad, (xmin, ymin, _, _) = self.resolution, self.pad_rows, self.box
         cw, ch = self.cell_width, self.cell_height

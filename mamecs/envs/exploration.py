@@ -45,8 +45,8 @@ class ExplorationEnv(EnvBase):
         seed: seeds the env's own generator; None draws it from torch's global RNG.
         backend: ``"torch"`` steps with whole-tensor torch ops (any device); ``"numba"`` with
             the compiled per-environment loops of ``mamecs.envs.kernels`` (CPU only, several
-            times faster there, the same results up to float32 rounding in the contact
-            forces); ``"auto"`` picks numba on a CPU.
+            times faster there; the same raster, physics and distances up to float32
+            rounding); ``"auto"`` picks numba on a CPU.
         **overrides: keys of ``ExplorationConfig`` to replace in ``config``.
     """
 
@@ -353,7 +353,7 @@ class ExplorationEnv(EnvBase):
             self.pos.numpy(),
             self.vel.numpy(),
             self.active.numpy(),
-            action_force.contiguous().numpy(),
+            action_force.detach().contiguous().numpy(),
             self.obstacles.numpy(),
             self.obstacle_active.numpy(),
             f32(cfg.contact_force),
@@ -541,7 +541,8 @@ class ExplorationEnv(EnvBase):
         valid = valid & (dist <= cfg.visual_range)
         keyed = torch.where(valid, dist, math.inf)
         take = min(k, keyed.shape[-1])
-        order = keyed.topk(take, dim=-1, largest=False).indices  # [B, N, take]
+        # Nearest first, ties in slot order (as the compiled kernel breaks them).
+        order = keyed.sort(dim=-1, stable=True).indices[..., :take]  # [B, N, take]
         seen = valid.gather(-1, order)
         parts = [rel.gather(2, order[..., None].expand(-1, -1, -1, 2)) / cfg.visual_range]
         if extra is not None:

@@ -2,10 +2,10 @@
 
 On a CPU, a step written as whole-tensor torch ops makes a temporary of every intermediate
 (each several MB at 1024 environments) and spends its time moving them through memory. These
-kernels compute the same quantities with one pass per environment and no temporaries, the
-environments split across threads. Each kernel is the counterpart of torch code that stays the
-reference, and the code used on other devices; ``tests/envs/test_kernels.py`` checks each pair
-on the same inputs:
+kernels compute the same quantities with one pass per environment and no batch-sized
+temporaries, the environments split across threads. Each kernel is the counterpart of torch
+code that stays the reference, and the code used on other devices;
+``tests/envs/test_kernels.py`` checks each pair on the same inputs:
 
 * ``stamp_discs`` <-> ``CoverageRaster.stamp``: the same cells, counts and seen areas, and new
   areas equal up to the order of a float64 sum;
@@ -40,7 +40,7 @@ _U56 = np.uint64(56)
 # A cell claimed during a stamp carries this flag beside its claim count; the count must
 # stay below it, so a stamp of more discs per environment takes the torch path.
 CLAIM_FLAG = 0x80
-MAX_DISCS = CLAIM_FLAG - 2
+MAX_DISCS = CLAIM_FLAG - 1
 BACKENDS = ("auto", "torch", "numba")
 
 
@@ -68,7 +68,7 @@ def _run(x, y, row_y, column, inv_cw, cw, xmin, r2, hair, g):
     by a hair, then in by one where the end cell's center fails the inside test.
     """
     dy2 = (row_y - y) * (row_y - y)
-    if not dy2 < r2:  # also the padding rows, whose height is infinite
+    if not dy2 <= r2:  # also the padding rows, whose height is infinite
         return 1, 0
     half = math.sqrt(r2 - dy2) * inv_cw
     lo = np.ceil((column - hair) - half)
@@ -79,7 +79,11 @@ def _run(x, y, row_y, column, inv_cw, cw, xmin, r2, hair, g):
     t = (-neg_hi + 0.5) * cw + xmin - x
     if t * t + dy2 - r2 > 0.0:
         neg_hi += 1.0
-    return int(max(lo, 0.0)), int(min(-neg_hi, g - 1.0))
+    # Clamped to the grid as floats, so that no far-off center overflows an int.
+    lo, hi = max(lo, 0.0), min(-neg_hi, g - 1.0)
+    if not lo <= hi:
+        return 1, 0
+    return int(lo), int(hi)
 
 
 @njit(inline="always", boundscheck=False, cache=True)
@@ -135,6 +139,8 @@ def stamp_discs(
                     continue
                 x = np.float64(centers[e, d, 0])
                 y = np.float64(centers[e, d, 1])
+                if not (math.isfinite(x) and math.isfinite(y)):
+                    continue  # the caller rejects these; never index with one
                 first = int(min(max(np.ceil(y * inv_ch + first_shift), 0.0), g + pad))
                 column = x * inv_cw - col_shift
                 inside = 0
@@ -216,6 +222,8 @@ def _share_claims(
             continue
         x = np.float64(centers[d, 0])
         y = np.float64(centers[d, 1])
+        if not (math.isfinite(x) and math.isfinite(y)):
+            continue
         first = int(min(max(np.ceil(y * inv_ch + first_shift), 0.0), g + pad))
         column = x * inv_cw - col_shift
         surplus = 0.0
@@ -231,9 +239,9 @@ def _share_claims(
 @njit(inline="always", boundscheck=False, cache=True)
 def _cell(center, offset, origin, width, g):
     """The grid index along one axis of the point ``center + offset`` (float32 arithmetic,
-    as ``CoverageRaster.known_around``), or -1 off the map."""
+    as ``CoverageRaster.known_around``), or -1 off the map (or not a number)."""
     index = np.floor((center + offset - origin) / width)
-    return -1 if (index < 0 or index >= g) else int(index)
+    return int(index) if 0 <= index < g else -1
 
 
 @njit(inline="always", boundscheck=False, cache=True)

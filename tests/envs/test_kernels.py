@@ -1,5 +1,8 @@
 """The compiled CPU kernels against the torch code they replace, on the same inputs."""
 
+import copy
+import math
+
 import pytest
 import torch
 
@@ -48,13 +51,50 @@ def test_stamp_and_patch_equal_the_torch_raster(envs, discs, resolution, radius,
     assert shared > 0  # the 1/k shares were exercised
 
 
-def test_more_discs_than_the_claim_flag_holds_take_the_torch_path():
-    reference, compiled = twin_rasters(2, 32, 0.05, (0.0, 0.0, 1.0, 1.0))
-    centers = torch.rand(2, MAX_DISCS + 4, 2, generator=torch.Generator().manual_seed(0))
-    active = torch.ones(2, MAX_DISCS + 4, dtype=torch.bool)
-    new, _ = compiled.stamp(centers, active, 0.05)
-    assert torch.equal(new, reference.stamp(centers, active, 0.05)[0])
+def test_a_cell_on_the_circle_is_inside():
+    """Radius and distances that are exact binary fractions put cell centers on the circle."""
+    reference, compiled = twin_rasters(1, 256, 1 / 16, (0.0, 0.0, 1.0, 1.0))
+    center = torch.tensor([[[100.5 / 256, 100.5 / 256 + 1 / 16]]])
+    active = torch.ones(1, 1, dtype=torch.bool)
+    assert torch.equal(
+        compiled.stamp(center, active, 1 / 16)[0], reference.stamp(center, active, 1 / 16)[0]
+    )
     assert torch.equal(compiled.cells, reference.cells)
+
+
+@pytest.mark.parametrize("stacked", [MAX_DISCS, MAX_DISCS + 3])
+def test_stacked_claims_stay_exact(stacked):
+    """Up to MAX_DISCS discs may claim one cell in a compiled stamp; after a stamp of more
+    (the torch path, counts above the compiled stamp's flag) the torch path stays."""
+    reference, compiled = twin_rasters(2, 32, 0.05, (0.0, 0.0, 1.0, 1.0))
+    centers = torch.full((2, stacked, 2), 0.5)
+    active = torch.ones(2, stacked, dtype=torch.bool)
+    for discs in (centers, centers[:, :1] + 0.01):
+        new, seen = compiled.stamp(discs, active[:, : discs.shape[1]], 0.05)
+        new_ref, seen_ref = reference.stamp(discs, active[:, : discs.shape[1]], 0.05)
+        torch.testing.assert_close(new, new_ref, rtol=0, atol=1e-9)
+        assert torch.equal(seen, seen_ref)
+        assert torch.equal(compiled.cells, reference.cells)
+        assert torch.equal(compiled.covered_cells, reference.covered_cells)
+    assert int(compiled.map_cells().max()) == stacked
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, 1e30])
+def test_a_stray_center_never_writes_outside_the_raster(bad):
+    raster = CoverageRaster(2, 64, backend="numba")
+    centers = torch.tensor([[[bad, 0.5], [0.5, 0.5]], [[0.5, bad], [0.2, 0.2]]])
+    active = torch.ones(2, 2, dtype=torch.bool)
+    if math.isfinite(bad):
+        raster.stamp(centers, active, 0.04)  # far off the map: covers nothing there
+        alone = CoverageRaster(2, 64, backend="numba")
+        alone.stamp(centers, torch.tensor([[False, True], [False, True]]), 0.04)
+        assert torch.equal(raster.cells, alone.cells)
+    else:
+        with pytest.raises(ValueError, match="finite"):
+            raster.stamp(centers, active, 0.04)
+    inactive = centers.clone()
+    inactive[..., 0, :] = math.nan  # an empty slot's stale center is never looked at
+    raster.stamp(inactive, active & torch.tensor([False, True]), 0.04)
 
 
 def rollout_states(config, steps=30, envs=24, seed=0):
@@ -102,6 +142,55 @@ def test_compiled_physics_and_observation_equal_torch_up_to_rounding(config):
         env.backend = "torch"
     if config.contact_force > 0:
         assert contacts > 0  # the soft contact forces were exercised
+
+
+TWINS = {
+    "explore16": ExplorationConfig.explore16(raster_resolution=128),
+    "ties": ExplorationConfig.explore4(visual_range=2.0, observed_agents=6, observed_obstacles=9),
+    "agents-overlap": ExplorationConfig.explore16(overlap_with="agents", raster_resolution=64),
+    "short-trail": ExplorationConfig.explore4(trajectory_length=1, observed_agents=0),
+}
+
+
+@pytest.mark.parametrize("config", TWINS.values(), ids=TWINS.keys())
+def test_one_step_from_the_same_state_gives_the_same_outputs(config):
+    """At every step of a torch rollout, a numba twin (a deep copy) takes the same step."""
+    reference = ExplorationEnv(config, num_envs=8, seed=1, backend="torch")
+    gen = torch.Generator().manual_seed(1)
+    twin = ExplorationEnv(config, num_envs=8, seed=1, backend="numba")
+    td = reference.reset()
+    # At reset the corners are symmetric: equal distances, nearest-first ties.
+    assert torch.equal(twin.reset()["agents", "observation"], td["agents", "observation"])
+    for _ in range(24):
+        twin = copy.deepcopy(reference)
+        twin.backend = twin.raster.backend = "numba"
+        td["agents", "action"] = torch.randint(
+            0, config.n_actions, (8, reference.n_agents), generator=gen
+        )
+        out, out_twin = reference.step(td.clone())["next"], twin.step(td.clone())["next"]
+        assert torch.equal(twin.raster.cells, reference.raster.cells)
+        for key in ("collisions", "obstacle_collisions", ("agents", "mask")):
+            assert torch.equal(out_twin[key], out[key]), key
+        for key in (
+            "exploration_rate",
+            "new_area",
+            ("agents", "reward"),
+            ("agents", "observation"),
+        ):
+            torch.testing.assert_close(out_twin[key], out[key], rtol=0, atol=1e-5, msg=str(key))
+        td = out
+
+
+def test_continuous_actions_may_carry_gradients():
+    env = ExplorationEnv(ExplorationConfig.explore4(action_type="continuous"), num_envs=2, seed=0)
+    policy = torch.nn.Linear(env.config.observation_dim, 2)
+
+    def act(td):
+        td["agents", "action"] = torch.tanh(policy(td["agents", "observation"]))
+        return td
+
+    assert env.backend == "numba"
+    assert env.rollout(3, act)["next", "agents", "reward"].shape == (2, 3, 4, 1)
 
 
 def test_backends_explore_alike():
