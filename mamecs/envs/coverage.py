@@ -241,8 +241,6 @@ class CoverageRaster:
             bad = centers[active & ~torch.isfinite(centers).all(-1)][:4].tolist()
             raise ValueError(f"active disc centers must be finite, got {bad}")
         b, n = centers.shape[:2]
-        g, pad, (xmin, ymin, _, _) = self.resolution, self.pad_rows, self.box
-        cw, ch = self.cell_width, self.cell_height
         new_cells = np.empty((b, n))
         seen_cells = np.empty((b, n))
         kernels.stamp_discs(
@@ -250,25 +248,32 @@ class CoverageRaster:
             self.covered_cells.numpy(),
             centers.contiguous().numpy(),
             active.contiguous().numpy(),
-            self._row_y.numpy(),
-            self._window(radius)[0],
-            self.row_stride,
-            pad - 1.5 - (ymin + radius) / ch,
-            1.0 / ch,
-            xmin / cw + 0.5,
-            1.0 / cw,
-            cw,
-            xmin,
-            radius * radius,
-            _HAIR,
-            g,
-            pad,
+            self._grid(radius),
             new_cells,
             seen_cells,
         )
         area = self.cell_area
         new_area = torch.from_numpy(new_cells).mul_(area).to(centers.dtype)
         return new_area, torch.from_numpy(seen_cells).mul_(area).to(centers.dtype)
+
+    def _grid(self, radius: float) -> kernels.RasterGrid:
+        g, pad, (xmin, ymin, _, _) = self.resolution, self.pad_rows, self.box
+        cw, ch = self.cell_width, self.cell_height
+        return kernels.RasterGrid(
+            g=g,
+            pad=pad,
+            n_rows=self._window(radius)[0],
+            row_stride=self.row_stride,
+            row_y=self._row_y.numpy(),
+            first_shift=pad - 1.5 - (ymin + radius) / ch,
+            inv_ch=1.0 / ch,
+            col_shift=xmin / cw + 0.5,
+            inv_cw=1.0 / cw,
+            cell_width=cw,
+            xmin=xmin,
+            r2=radius * radius,
+            hair=_HAIR,
+        )
 
     def seen_area(self, centers: torch.Tensor, active: torch.Tensor, radius: float) -> torch.Tensor:
         """Area of each disc [B, N] already covered, without covering anything."""

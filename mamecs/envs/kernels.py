@@ -23,6 +23,7 @@ trajectories part while their statistics agree.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -44,6 +45,25 @@ MAX_DISCS = CLAIM_FLAG - 1
 BACKENDS = ("auto", "torch", "numba")
 
 
+class RasterGrid(NamedTuple):
+    """What the compiled stamp needs of a ``CoverageRaster`` for discs of one radius; the
+    names are ``CoverageRaster._disc_rows``'s."""
+
+    g: int  # cells per side
+    pad: int  # blank rows above and below the map
+    n_rows: int  # rows a disc may cross
+    row_stride: int  # bytes per row
+    row_y: np.ndarray  # [G + 2 pad] float64, cell-center heights (inf off the map)
+    first_shift: float  # a disc's first row is ceil(y * inv_ch + first_shift)
+    inv_ch: float
+    col_shift: float  # its center's column is x * inv_cw - col_shift
+    inv_cw: float
+    cell_width: float
+    xmin: float
+    r2: float  # the radius squared
+    hair: float  # in cells: moves a run's computed ends outward
+
+
 def resolve_backend(backend: str, device: torch.device) -> str:
     """``"numba"`` or ``"torch"``: what ``backend`` means on ``device`` (auto: numba on a CPU)."""
     if backend not in BACKENDS:
@@ -61,16 +81,17 @@ def set_threads(threads: int) -> None:
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _run(x, y, row_y, column, inv_cw, cw, xmin, r2, hair, g):
+def _run(x, y, row_y, column, grid):
     """First and last column of the cells of one grid row inside the disc; (1, 0) if none.
 
     ``CoverageRaster._disc_rows`` for one row: the ends from the circle's equation, moved out
     by a hair, then in by one where the end cell's center fails the inside test.
     """
+    r2, cw, xmin, hair = grid.r2, grid.cell_width, grid.xmin, grid.hair
     dy2 = (row_y - y) * (row_y - y)
     if not dy2 <= r2:  # also the padding rows, whose height is infinite
         return 1, 0
-    half = math.sqrt(r2 - dy2) * inv_cw
+    half = math.sqrt(r2 - dy2) * grid.inv_cw
     lo = np.ceil((column - hair) - half)
     t = (lo + 0.5) * cw + xmin - x
     if t * t + dy2 - r2 > 0.0:
@@ -80,7 +101,7 @@ def _run(x, y, row_y, column, inv_cw, cw, xmin, r2, hair, g):
     if t * t + dy2 - r2 > 0.0:
         neg_hi += 1.0
     # Clamped to the grid as floats, so that no far-off center overflows an int.
-    lo, hi = max(lo, 0.0), min(-neg_hi, g - 1.0)
+    lo, hi = max(lo, 0.0), min(-neg_hi, grid.g - 1.0)
     if not lo <= hi:
         return 1, 0
     return int(lo), int(hi)
@@ -92,30 +113,23 @@ def _byte_mask(first_byte, last_byte):
     return (_ALL << (_U8 * np.uint64(first_byte))) & (_ALL >> (_U8 * np.uint64(7 - last_byte)))
 
 
+@njit(inline="always", boundscheck=False, cache=True)
+def _first_row(x, y, grid):
+    """A disc's first candidate row (the raster's padded rows) and its center's column in
+    cell-center units, as ``CoverageRaster._disc_rows``; row -1 for a center that is not
+    a number."""
+    if not (math.isfinite(x) and math.isfinite(y)):
+        return -1, 0.0  # the caller rejects these; never index with one
+    first = int(min(max(np.ceil(y * grid.inv_ch + grid.first_shift), 0.0), grid.g + grid.pad))
+    return first, x * grid.inv_cw - grid.col_shift
+
+
 @njit(parallel=True, boundscheck=False, cache=True)
-def stamp_discs(
-    words,
-    covered,
-    centers,
-    active,
-    row_y,
-    n_rows,
-    row_stride,
-    first_shift,
-    inv_ch,
-    col_shift,
-    inv_cw,
-    cw,
-    xmin,
-    r2,
-    hair,
-    g,
-    pad,
-    new_cells,
-    seen_cells,
-):
+def stamp_discs(words, covered, centers, active, grid, new_cells, seen_cells):
     """``CoverageRaster.stamp`` on the raster's words [B, words] uint64; writes the cells each
     disc [B, N] covers first (a cell claimed by k discs counts 1/k to each) and had seen.
+
+    ``grid``: the raster's constants for this radius (``RasterGrid``).
 
     A run's words are read and written whole: a word whose run bytes are all covered is left
     alone, and in the others every uncovered or just-claimed byte takes one more claim and the
@@ -124,8 +138,9 @@ def stamp_discs(
     cleared, leaving each newly covered cell holding its number of claims.
     """
     b, n = active.shape
+    n_rows, row_stride, row_y = grid.n_rows, grid.row_stride, grid.row_y
     chunks = min(b, 64)  # a scratch list per chunk of environments, not per environment
-    width = (int(2.0 * math.sqrt(r2) * inv_cw) + 3) // 8 + 2  # words a run can touch
+    width = (int(2.0 * math.sqrt(grid.r2) * grid.inv_cw) + 3) // 8 + 2  # words a run touches
     for chunk in prange(chunks):
         claimed = np.empty(n * n_rows * width, np.int64)
         for e in range(chunk * b // chunks, (chunk + 1) * b // chunks):
@@ -135,18 +150,14 @@ def stamp_discs(
             for d in range(n):
                 new_cells[e, d] = 0.0
                 seen_cells[e, d] = 0.0
-                if not active[e, d]:
+                x, y = np.float64(centers[e, d, 0]), np.float64(centers[e, d, 1])
+                first, column = _first_row(x, y, grid)
+                if not active[e, d] or first < 0:
                     continue
-                x = np.float64(centers[e, d, 0])
-                y = np.float64(centers[e, d, 1])
-                if not (math.isfinite(x) and math.isfinite(y)):
-                    continue  # the caller rejects these; never index with one
-                first = int(min(max(np.ceil(y * inv_ch + first_shift), 0.0), g + pad))
-                column = x * inv_cw - col_shift
                 inside = 0
                 fresh = np.uint64(0)
                 for r in range(first, first + n_rows):
-                    lo, hi = _run(x, y, row_y[r], column, inv_cw, cw, xmin, r2, hair, g)
+                    lo, hi = _run(x, y, row_y[r], column, grid)
                     if hi < lo:
                         continue
                     inside += hi - lo + 1
@@ -168,25 +179,7 @@ def stamp_discs(
                 new_cells[e, d] = np.float64(fresh)
                 seen_cells[e, d] = np.float64(inside) - np.float64(fresh)
             if shared:
-                _share_claims(
-                    env.view(np.uint8),
-                    centers[e],
-                    active[e],
-                    row_y,
-                    n_rows,
-                    row_stride,
-                    first_shift,
-                    inv_ch,
-                    col_shift,
-                    inv_cw,
-                    cw,
-                    xmin,
-                    r2,
-                    hair,
-                    g,
-                    pad,
-                    new_cells[e],
-                )
+                _share_claims(env.view(np.uint8), centers[e], active[e], grid, new_cells[e])
             total = 0.0
             for d in range(n):
                 total += new_cells[e, d]
@@ -196,39 +189,18 @@ def stamp_discs(
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _share_claims(
-    cells,
-    centers,
-    active,
-    row_y,
-    n_rows,
-    row_stride,
-    first_shift,
-    inv_ch,
-    col_shift,
-    inv_cw,
-    cw,
-    xmin,
-    r2,
-    hair,
-    g,
-    pad,
-    new_cells,
-):
+def _share_claims(cells, centers, active, grid, new_cells):
     """Takes from each disc [N] of one environment the surplus 1 - 1/k of every cell that k
     discs claimed in this stamp (flagged bytes hold 0x80 + k)."""
+    n_rows, row_stride, row_y = grid.n_rows, grid.row_stride, grid.row_y
     for d in range(active.shape[0]):
-        if not active[d]:
+        x, y = np.float64(centers[d, 0]), np.float64(centers[d, 1])
+        first, column = _first_row(x, y, grid)
+        if not active[d] or first < 0:
             continue
-        x = np.float64(centers[d, 0])
-        y = np.float64(centers[d, 1])
-        if not (math.isfinite(x) and math.isfinite(y)):
-            continue
-        first = int(min(max(np.ceil(y * inv_ch + first_shift), 0.0), g + pad))
-        column = x * inv_cw - col_shift
         surplus = 0.0
         for r in range(first, first + n_rows):
-            lo, hi = _run(x, y, row_y[r], column, inv_cw, cw, xmin, r2, hair, g)
+            lo, hi = _run(x, y, row_y[r], column, grid)
             for c in range(r * row_stride + lo, r * row_stride + hi + 1):
                 v = cells[c]
                 if v > CLAIM_FLAG + 1:
@@ -307,6 +279,30 @@ def _push(dx, dy, dist_min, strength, margin):
     return scale * dx, scale * dy
 
 
+@njit(inline="always", boundscheck=False, cache=True)
+def _pushes(x, y, bodies, present, skip, gap, strength, margin):
+    """The summed contact force on a body at (x, y) from the ``present`` [M] ``bodies``
+    [M, 2] other than index ``skip``, summed in index order as torch's ``.sum``."""
+    sx, sy = np.float32(0.0), np.float32(0.0)
+    for j in range(bodies.shape[0]):
+        if present[j] and j != skip:
+            px, py = _push(x - bodies[j, 0], y - bodies[j, 1], gap, strength, margin)
+            sx += px
+            sy += py
+    return sx, sy
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _touching(x, y, bodies, present, skip, gap):
+    """How many of the ``present`` bodies other than ``skip`` are closer than ``gap``."""
+    count = 0
+    for j in range(bodies.shape[0]):
+        if present[j] and j != skip:
+            dx, dy = x - bodies[j, 0], y - bodies[j, 1]
+            count += np.float32(math.sqrt(np.float64(dx) * dx + np.float64(dy) * dy)) < gap
+    return np.float32(count)
+
+
 @njit(parallel=True, boundscheck=False, cache=True)
 def advance_bodies(
     pos,
@@ -345,33 +341,13 @@ def advance_bodies(
         fy = np.zeros(n, np.float32)
         if strength > 0:
             for i in range(n):
-                if not active[e, i]:
-                    continue
-                sx, sy = f32(0.0), f32(0.0)
-                for j in range(n):
-                    if j != i and active[e, j]:
-                        px, py = _push(
-                            pos[e, i, 0] - pos[e, j, 0],
-                            pos[e, i, 1] - pos[e, j, 1],
-                            agent_gap,
-                            strength,
-                            margin,
-                        )
-                        sx += px
-                        sy += py
-                ox, oy = f32(0.0), f32(0.0)
-                for j in range(obstacles.shape[1]):
-                    if obstacle_active[e, j]:
-                        px, py = _push(
-                            pos[e, i, 0] - obstacles[e, j, 0],
-                            pos[e, i, 1] - obstacles[e, j, 1],
-                            obstacle_gap,
-                            strength,
-                            margin,
-                        )
-                        ox += px
-                        oy += py
-                fx[i], fy[i] = sx + ox, sy + oy
+                if active[e, i]:
+                    x, y = pos[e, i, 0], pos[e, i, 1]
+                    sx, sy = _pushes(x, y, pos[e], active[e], i, agent_gap, strength, margin)
+                    ox, oy = _pushes(
+                        x, y, obstacles[e], obstacle_active[e], -1, obstacle_gap, strength, margin
+                    )
+                    fx[i], fy[i] = sx + ox, sy + oy
         for i in range(n):
             wall_hit[e, i] = 0.0
             if not active[e, i]:
@@ -393,18 +369,12 @@ def advance_bodies(
         for i in range(n):
             agent_hits[e, i] = 0.0
             obstacle_hits[e, i] = 0.0
-            if not active[e, i]:
-                continue
-            for j in range(n):
-                if j != i and active[e, j]:
-                    dx, dy = pos[e, i, 0] - pos[e, j, 0], pos[e, i, 1] - pos[e, j, 1]
-                    if f32(math.sqrt(np.float64(dx) * dx + np.float64(dy) * dy)) < agent_gap:
-                        agent_hits[e, i] += 1.0
-            for j in range(obstacles.shape[1]):
-                if obstacle_active[e, j]:
-                    dx, dy = pos[e, i, 0] - obstacles[e, j, 0], pos[e, i, 1] - obstacles[e, j, 1]
-                    if f32(math.sqrt(np.float64(dx) * dx + np.float64(dy) * dy)) < obstacle_gap:
-                        obstacle_hits[e, i] += 1.0
+            if active[e, i]:
+                x, y = pos[e, i, 0], pos[e, i, 1]
+                agent_hits[e, i] = _touching(x, y, pos[e], active[e], i, agent_gap)
+                obstacle_hits[e, i] = _touching(
+                    x, y, obstacles[e], obstacle_active[e], -1, obstacle_gap
+                )
 
 
 @njit(inline="always", boundscheck=False, cache=True)
