@@ -16,8 +16,10 @@ an import: the setting is process-wide. ``MAMECS_TUNE_MALLOC=0`` leaves glibc's 
 ``zeros_on_huge_pages`` allocates a large buffer that is read at scattered places every step
 (the coverage raster, tens of MB at 1024 environments) on 2 MiB pages where the kernel allows
 them (Linux transparent huge pages in ``madvise`` or ``always`` mode), so that those reads do
-not each miss the TLB. Measured at 1024 x 16 on the 2-core VM, 4 alternating runs: the compiled
-env step 31-33 ms on 4 KiB pages, 25 ms on huge pages. Elsewhere it is plain ``torch.zeros``.
+not each miss the TLB. Measured at 1024 x 16 on the 2-core VM with the compiled step, 4
+alternating runs with torch's switch for huge pages on every large buffer
+(``THP_MEM_ALLOC_ENABLE``) off and on: 31-33 ms per step against 25 ms; with this function for
+the raster alone, 26-27 ms. Elsewhere it is plain ``torch.zeros``.
 """
 
 from __future__ import annotations
