@@ -65,11 +65,20 @@ def test_default_config_composes_to_the_papers_hyperparameters():
         (["algorithm.gamma=1.5"], "algorithm.gamma"),
         (["+env.overrides.lifetime=0"], "lifetime"),
         (["+env.overrides.lifetme=10"], "lifetme"),
+        (["env.backend=jit"], "env.backend"),
     ],
 )
 def test_out_of_range_values_are_rejected_by_name(overrides, name):
     with pytest.raises(ValueError, match=name.replace(".", r"\.")):
         to_train_config(compose_config(*overrides))
+
+
+def test_the_env_backend_reaches_the_training_env():
+    from mamecs.builders import build_training_env
+
+    for backend in ("torch", "numba"):
+        cfg = to_train_config(compose_config(f"env.backend={backend}", "env.num_envs=2"))
+        assert build_training_env(cfg.env, seed=0).backend == backend
 
 
 def test_unknown_keys_are_rejected_by_name():
