@@ -400,6 +400,26 @@ def _nearest(rx, ry, valid, k, visual_range, order, dists):
     return kept
 
 
+@njit(inline="always", boundscheck=False, cache=True)
+def _nearest_block(row, at, order, k, rx, ry, visual_range, vel, i, max_speed):
+    """Writes ``ExplorationEnv._nearest``'s block from ``row[at]`` on: per slot the offset
+    / visual range, the velocity relative to agent i / max speed when ``vel`` [M, 2] is
+    given, and a seen flag; zeros past the last entity. Returns the index after it."""
+    width = 3 if vel is None else 5
+    for slot in range(k):
+        j = order[slot]
+        if j < 0:
+            row[at : at + width] = 0.0
+        else:
+            row[at], row[at + 1] = rx[j] / visual_range, ry[j] / visual_range
+            if vel is not None:
+                row[at + 2] = (vel[j, 0] - vel[i, 0]) / max_speed
+                row[at + 3] = (vel[j, 1] - vel[i, 1]) / max_speed
+            row[at + width - 1] = 1.0
+        at += width
+    return at
+
+
 @njit(parallel=True, boundscheck=False, cache=True)
 def observe(
     pos,
@@ -462,16 +482,9 @@ def observe(
                 rx[j], ry[j] = pos[e, j, 0] - px, pos[e, j, 1] - py
                 valid[j] = active[e, j] and j != i
             _nearest(rx[:n], ry[:n], valid[:n], k_agents, visual_range, order, dists)
-            for slot in range(k_agents):
-                j = order[slot]
-                if j < 0:
-                    row[at : at + 5] = 0.0
-                else:
-                    row[at], row[at + 1] = rx[j] / visual_range, ry[j] / visual_range
-                    row[at + 2] = (vel[e, j, 0] - vel[e, i, 0]) / max_speed
-                    row[at + 3] = (vel[e, j, 1] - vel[e, i, 1]) / max_speed
-                    row[at + 4] = 1.0
-                at += 5
+            at = _nearest_block(
+                row, at, order, k_agents, rx, ry, visual_range, vel[e], i, max_speed
+            )
             for j in range(n_obstacles):
                 rx[j], ry[j] = obstacles[e, j, 0] - px, obstacles[e, j, 1] - py
                 valid[j] = obstacle_active[e, j]
@@ -484,14 +497,9 @@ def observe(
                 order,
                 dists,
             )
-            for slot in range(k_obstacles):
-                j = order[slot]
-                if j < 0:
-                    row[at : at + 3] = 0.0
-                else:
-                    row[at], row[at + 1] = rx[j] / visual_range, ry[j] / visual_range
-                    row[at + 2] = 1.0
-                at += 3
+            at = _nearest_block(
+                row, at, order, k_obstacles, rx, ry, visual_range, None, i, max_speed
+            )
             _patch(cells[e], px, py, offsets, x0, y0, fcw, fch, g, pad, row_stride, cols, patch, 0)
             for c in range(patch_cells):
                 row[at + c] = patch[c]
