@@ -330,7 +330,7 @@ class MAMECSLoss(LossModule):
         inputs = self._inputs(next_td)
         logits = self._logits(inputs.copy(), self.target_actor_network_params)
         log_p = F.log_softmax(logits, -1)
-        next_action = torch.distributions.Categorical(logits=logits).sample()
+        next_action = sample_categorical(log_p.exp())
         inputs.set(keys.action, next_action)
         q_all, _, _ = self._critic(inputs, self.target_critic_network_params, need_weights=False)
         soft_value = (log_p.exp() * (q_all - self._alpha * log_p)).sum(-1)  # [B, N]
@@ -356,7 +356,7 @@ class MAMECSLoss(LossModule):
         log_p = F.log_softmax(logits, -1)  # [B, N, |A|]
         p = log_p.exp()
         with torch.no_grad():
-            action = torch.distributions.Categorical(logits=logits.detach()).sample()
+            action = sample_categorical(p.detach())
             inputs.set(keys.action, action)
             q_all, _, _ = self._critic(
                 inputs, self.critic_network_params, need_weights=False, state=state
@@ -384,6 +384,19 @@ class MAMECSLoss(LossModule):
         """SAC's temperature loss: log(alpha) * (H - target), per valid agent-sample."""
         gap = (entropy - self.target_entropy).detach()
         return self.log_alpha * _valid_mean(gap, valid)
+
+
+def sample_categorical(probs: torch.Tensor) -> torch.Tensor:
+    """One draw per row of ``probs`` [..., K] (rows summing to 1), int64 [...].
+
+    By the inverse CDF from one uniform per row: the number of cumulative probabilities
+    below it. The same law as ``torch.distributions.Categorical(probs).sample()`` at a
+    fraction of its cost (no multinomial sampler, no argument checks); a uniform above a
+    cumulative sum rounded below 1 takes the last action.
+    """
+    uniform = torch.rand(probs.shape[:-1] + (1,), dtype=probs.dtype, device=probs.device)
+    below = probs.cumsum(-1) < uniform
+    return below.sum(-1).clamp_max_(probs.shape[-1] - 1)
 
 
 def _valid_mean(value: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

@@ -202,8 +202,12 @@ def attention_entropies(
     attention: torch.Tensor, mask: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Both reductions of ``attention_entropy`` from one pass: ``([H], [H, N])``."""
-    entropy = -torch.xlogy(attention, attention).sum(-1)  # [B, H, N]; 0 log 0 = 0
-    counted = (attention_mask(mask).sum(-1) > 0).to(entropy.dtype)[:, None, :]  # [B, 1, N]
+    # 0 log 0 = 0 as 0 * log(tiny): the same values as xlogy at under half its cost here.
+    log_attention = attention.clamp_min(torch.finfo(attention.dtype).tiny).log()
+    entropy = -(attention * log_attention).sum(-1)  # [B, H, N]
+    mask = mask.to(torch.bool)
+    # Agent i attends to someone when it and at least one other agent are active.
+    counted = (mask & (mask.sum(-1, keepdim=True) > 1)).to(entropy.dtype)[:, None, :]  # [B, 1, N]
     total = (entropy * counted).sum(0)  # [H, N]
     count = counted.sum(0)  # [1, N]
     # 0 / 0 = NaN marks a slot with no sample.

@@ -12,6 +12,7 @@ from torch import nn
 from torchrl.objectives import SoftUpdate
 
 from mamecs.losses import MAMECSLoss
+from mamecs.losses.mamecs import sample_categorical
 from mamecs.modules import AttentionCritic, make_actor, make_policy_network
 
 B, N, D, A, H = 32, 4, 6, 5, 2
@@ -361,3 +362,17 @@ def test_target_network_warning_is_silenced_by_soft_update():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         loss(transition())
+
+
+def test_sample_categorical_draws_each_action_at_its_probability():
+    """The inverse-CDF sampler of the loss has Categorical's law: per-action frequencies
+    within 5 standard errors, never an action of probability 0, int64 of the batch shape."""
+    torch.manual_seed(0)
+    probs = torch.tensor([[0.5, 0.0, 0.2, 0.3, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0]])
+    draws = 200_000
+    sample = sample_categorical(probs.expand(draws, 2, 5))
+    assert sample.dtype == torch.int64 and sample.shape == (draws, 2)
+    freq = F.one_hot(sample, 5).float().mean(0)  # [2, 5]
+    stderr = (probs * (1 - probs) / draws).sqrt()
+    assert ((freq - probs).abs() <= 5 * stderr + 1e-12).all(), freq
+    assert (freq[probs == 0] == 0).all()
