@@ -28,7 +28,10 @@ from typing import NamedTuple
 import numba
 import numpy as np
 import torch
+from llvmlite import ir
 from numba import njit, prange
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 # Byte-lane constants of a uint64 word holding 8 cells.
 _ALL = np.uint64(0xFFFFFFFFFFFFFFFF)
@@ -80,6 +83,36 @@ def set_threads(threads: int) -> None:
     numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
 
 
+@intrinsic
+def _prefetch(typingctx, array, index):
+    """Asks the CPU to fetch the cache line of ``array[index]`` (1-D) ahead of its use.
+
+    A hint only (LLVM's ``llvm.prefetch``): it never faults, changes no value, and makes
+    nothing wait. The raster is tens of MB at 1024 environments and each environment's
+    reads are scattered over it, so the kernels fetch the next environment's lines while
+    they work on this one's instead of stalling on every miss.
+    """
+
+    def codegen(context, builder, signature, args):
+        array_type = signature.args[0]
+        view = context.make_array(array_type)(context, builder, args[0])
+        pointer = cgutils.get_item_pointer(
+            context, builder, array_type, view, [args[1]], wraparound=False
+        )
+        i8_pointer, i32 = ir.IntType(8).as_pointer(), ir.IntType(32)
+        hint = cgutils.get_or_insert_function(
+            builder.module,
+            ir.FunctionType(ir.VoidType(), [i8_pointer, i32, i32, i32]),
+            "llvm.prefetch.p0",
+        )
+        # read, keep in all cache levels, data (not instruction) cache
+        flags = [ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)]
+        builder.call(hint, [builder.bitcast(pointer, i8_pointer), *flags])
+        return context.get_dummy_value()
+
+    return types.void(array, index), codegen
+
+
 @njit(inline="always", boundscheck=False, cache=True)
 def _run(x, y, row_y, column, grid):
     """First and last column of the cells of one grid row inside the disc; (1, 0) if none.
@@ -124,6 +157,19 @@ def _first_row(x, y, grid):
     return first, x * grid.inv_cw - grid.col_shift
 
 
+@njit(inline="always", boundscheck=False, cache=True)
+def _prefetch_discs(env, centers, active, grid):
+    """Prefetches the words of ``env`` around the centers of the ``active`` discs, a line
+    per candidate row: what ``stamp_discs`` will read for this environment."""
+    for d in range(active.shape[0]):
+        if active[d]:
+            first, column = _first_row(np.float64(centers[d, 0]), np.float64(centers[d, 1]), grid)
+            if first >= 0:
+                cell = int(min(max(column, 0.0), grid.g - 1.0))
+                for r in range(first, first + grid.n_rows):
+                    _prefetch(env, (r * grid.row_stride + cell) >> 3)
+
+
 @njit(parallel=True, boundscheck=False, cache=True)
 def stamp_discs(words, covered, centers, active, grid, new_cells, seen_cells):
     """``CoverageRaster.stamp`` on the raster's words [B, words] uint64; writes the cells each
@@ -143,7 +189,10 @@ def stamp_discs(words, covered, centers, active, grid, new_cells, seen_cells):
     width = (int(2.0 * math.sqrt(grid.r2) * grid.inv_cw) + 3) // 8 + 2  # words a run touches
     for chunk in prange(chunks):
         claimed = np.empty(n * n_rows * width, np.int64)
-        for e in range(chunk * b // chunks, (chunk + 1) * b // chunks):
+        last = (chunk + 1) * b // chunks - 1
+        for e in range(chunk * b // chunks, last + 1):
+            if e < last:
+                _prefetch_discs(words[e + 1], centers[e + 1], active[e + 1], grid)
             env = words[e]
             n_claimed = 0
             shared = False
@@ -229,6 +278,22 @@ def _patch(env, cx, cy, offsets, x0, y0, fcw, fch, g, pad, row_stride, cols, out
         for j in range(p):
             known = row < 0 or cols[j] < 0 or env[base + cols[j]] != 0
             out[at + i * p + j] = 1 if known else 0
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _prefetch_patch(env, cx, cy, offsets, x0, y0, fcw, fch, g, pad, row_stride):
+    """Prefetches the lines of ``env`` that ``_patch`` will read around (cx, cy)."""
+    p = offsets.shape[0]
+    first = max(_cell(cx, offsets[0], x0, fcw, g), 0)
+    last = _cell(cx, offsets[p - 1], x0, fcw, g)
+    last = g - 1 if last < 0 else last
+    for i in range(p):
+        row = _cell(cy, offsets[i], y0, fch, g)
+        if row >= 0:
+            base = (row + pad) * row_stride
+            for c in range(first, last, 64):  # a line holds 64 cells
+                _prefetch(env, base + c)
+            _prefetch(env, base + last)
 
 
 @njit(parallel=True, boundscheck=False, cache=True)
@@ -463,6 +528,13 @@ def observe(
         dists = np.empty(max(k_agents, k_obstacles, 1), np.float32)
         cols = np.empty(p, np.int64)
         patch = np.empty(patch_cells, np.uint8)
+        if e + 1 < b:  # the next environment of this thread's share, as a rule
+            for i in range(n):
+                if active[e + 1, i]:
+                    cx, cy = pos[e + 1, i, 0], pos[e + 1, i, 1]
+                    _prefetch_patch(
+                        cells[e + 1], cx, cy, offsets, x0, y0, fcw, fch, g, pad, row_stride
+                    )
         for i in range(n):
             row = out[e, i]
             if not active[e, i]:
