@@ -6,7 +6,9 @@
 Each (preset, policy) pair runs ``--episodes`` 60-step episodes, ``--num-envs`` at a time, from
 the same env seed, so both policies meet the same initial maps. Prints a markdown table of the
 end-of-episode metrics (mean ± std over episodes) and the wall times, and writes the same as
-JSON (default ``experiments/results/baselines.json``).
+JSON (default ``experiments/results/baselines.json``) in the layout of ``mamecs-eval``'s
+output: ``{"mean", "std"}`` per metric (std over episodes, not the sample estimate), and
+``success_rate``.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from mamecs.configs import PRESETS
 from mamecs.envs.config import ExplorationConfig
 from mamecs.envs.exploration import ExplorationEnv
 from mamecs.envs.heuristics import METRICS, FrontierPolicy, RandomPolicy, run_episodes
+from mamecs.evaluate import summarize
 
 try:
     from tqdm import tqdm
@@ -61,14 +64,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def summarize(metrics: dict[str, torch.Tensor]) -> dict[str, float]:
-    """Mean and std over episodes of every metric; success as a rate."""
-    out: dict[str, float] = {}
-    for key in METRICS:
-        value = metrics[key].double()
-        out[f"{key}_mean"] = float(value.mean())
-        out[f"{key}_std"] = float(value.std()) if value.numel() > 1 else 0.0
-    return out
+def _mean_std(stat: dict, scale: float = 1.0, digits: int = 2) -> str:
+    return f"{scale * stat['mean']:.{digits}f} ± {scale * stat['std']:.{digits}f}"
 
 
 def markdown_table(rows: list[dict]) -> str:
@@ -80,11 +77,9 @@ def markdown_table(rows: list[dict]) -> str:
     for r in rows:
         lines.append(
             f"| {r['preset']} | {r['policy']} | {r['episodes']} "
-            f"| {100 * r['exploration_rate_mean']:.1f} ± {100 * r['exploration_rate_std']:.1f} "
-            f"| {r['collisions_mean']:.2f} ± {r['collisions_std']:.2f} "
-            f"| {r['obstacle_collisions_mean']:.2f} ± {r['obstacle_collisions_std']:.2f} "
-            f"| {r['reward_mean']:.1f} ± {r['reward_std']:.1f} "
-            f"| {100 * r['success_mean']:.1f} | {r['wall_s']:.1f} |"
+            f"| {_mean_std(r['exploration_rate'], 100, 1)} | {_mean_std(r['collisions'])} "
+            f"| {_mean_std(r['obstacle_collisions'])} | {_mean_std(r['reward'], digits=1)} "
+            f"| {100 * r['success_rate']:.1f} | {r['wall_s']:.1f} |"
         )
     return "\n".join(lines)
 
@@ -111,10 +106,10 @@ def run_pair(preset: str, policy_name: str, args: argparse.Namespace, progress) 
         progress(preset, policy_name, args.episodes - max(left, 0))
     wall = time.perf_counter() - start
     merged = {key: torch.cat(value) for key, value in chunks.items()}
+    # The same statistics as mamecs-eval's: {mean, std} per metric, episodes, success_rate.
     return {
         "preset": preset,
         "policy": policy_name,
-        "episodes": int(merged["exploration_rate"].numel()),
         "num_envs": num_envs,
         "wall_s": wall,
         **summarize(merged),

@@ -181,10 +181,11 @@ class FrontierPolicy:
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():
-            choice, has_target = self.assign()
+            covered = self.covered_map()  # read once for the targets and the gains
+            choice, has_target = self.assign(covered)
             desired = self.desired_velocity(choice, has_target)
             force = self.candidates(desired)  # [B, N, K, 2]
-            pick = self.plan(force, desired, self.gain_map())  # [B, N]
+            pick = self.plan(force, desired, self.gain_map(covered))  # [B, N]
             if self.env.config.action_type == "discrete":
                 action = pick  # the candidates are the discrete actions, in order
             else:
@@ -194,14 +195,19 @@ class FrontierPolicy:
         return tensordict
 
     # ------------------------------------------------------------------ targets
-    def frontier(self) -> torch.Tensor:
-        """Which coarse cells are still targets, [B, T] bool (T = coarse**2)."""
-        covered = (self._map_cells() > 0).to(torch.float32)  # [B, 1, G, G]
+    def covered_map(self) -> torch.Tensor:
+        """1.0 where the raster's cell is covered, else 0.0, [B, 1, G, G] (row = y)."""
+        return (self._map_cells() > 0).to(torch.float32)
+
+    def frontier(self, covered: torch.Tensor | None = None) -> torch.Tensor:
+        """Which coarse cells are still targets, [B, T] bool (T = coarse**2); ``covered`` is
+        ``covered_map()`` when the caller has it."""
+        covered = self.covered_map() if covered is None else covered
         fraction = F.adaptive_avg_pool2d(covered, self.coarse)  # [B, 1, C, C]
         return (fraction < self.explored_fraction).flatten(1)
 
-    def assign(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Auctions the frontier among the active agents.
+    def assign(self, covered: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Auctions the frontier among the active agents (``covered`` as in ``frontier``).
 
         Returns each agent's target index [B, N] (int64) and whether it has one [B, N].
         """
@@ -215,7 +221,7 @@ class FrontierPolicy:
         cost = dist * (1.0 + self.heading_weight * (1.0 - cos) * (speed > 1e-3))
         # A unique tie-break by slot, so the auction never has two winners for one target.
         cost = cost + self.env._slots.to(cost.dtype)[None, :, None] * 1e-6
-        open_ = self.frontier()[:, None] & active[..., None]  # [B, N, T]
+        open_ = self.frontier(covered)[:, None] & active[..., None]  # [B, N, T]
         cost = torch.where(open_, cost, math.inf)
 
         choice = torch.zeros(b, n, dtype=torch.int64, device=pos.device)
@@ -307,14 +313,14 @@ class FrontierPolicy:
         exact = ((desired - coast) * cfg.mass / (cfg.dt * cfg.force_scale)).clamp(-1, 1)
         return torch.cat([exact[:, :, None], self._compass.expand(b, n, -1, -1)], 2)
 
-    def gain_map(self) -> torch.Tensor:
+    def gain_map(self, covered: torch.Tensor | None = None) -> torch.Tensor:
         """Uncovered fraction of an exploration disc centered on each cell, [B, 1, R, R].
 
         The raster is average-pooled to R x R (R = ``gain_resolution``) and convolved with an
         anti-aliased disc; outside the map counts as covered, so a disc against a wall is
-        worth only its part inside the map.
+        worth only its part inside the map. ``covered`` as in ``frontier``.
         """
-        uncovered = (self._map_cells() == 0).to(torch.float32)  # [B, 1, G, G]
+        uncovered = 1.0 - (self.covered_map() if covered is None else covered)  # [B, 1, G, G]
         uncovered = F.adaptive_avg_pool2d(uncovered, self.gain_resolution)
         return F.conv2d(uncovered, self._disc, padding=self._disc.shape[-1] // 2)
 
