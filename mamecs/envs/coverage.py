@@ -26,7 +26,7 @@ import torch
 
 from mamecs.allocator import zeros_on_huge_pages
 from mamecs.envs import kernels
-from mamecs.envs.kernels import resolve_backend
+from mamecs.envs.kernels import resolve_backend, start_threads
 
 DEFAULT_RESOLUTION = 256
 _WORD = 8  # cells per int64 word
@@ -96,6 +96,8 @@ class CoverageRaster:
         self.num_envs = int(num_envs)
         self.device = torch.device(device)
         self.backend = resolve_backend(backend, self.device)
+        if self.backend == "numba":
+            start_threads()  # before torch's thread count can be undone by a first kernel
         self.resolution = g = int(resolution)
         self.box = (xmin, ymin, xmax, ymax)
         self.max_radius = float(max_radius)

@@ -80,7 +80,37 @@ def resolve_backend(backend: str, device: torch.device) -> str:
 
 def set_threads(threads: int) -> None:
     """Uses ``threads`` threads in the kernels (numba's pool, apart from torch's)."""
+    start_threads()  # numba's first set_num_threads would start the pool itself
     numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+
+
+_pool_started = False
+
+
+def start_threads() -> None:
+    """Starts numba's thread pool now, leaving torch's thread count as it was.
+
+    Where numba's threading layer is OpenMP, it shares the OpenMP runtime with torch, and
+    starting its pool (its first parallel launch, or its first ``set_num_threads``) sets
+    that runtime's thread count to one per core: a ``torch.set_num_threads`` made before
+    it was silently undone (measured: 1 became 2 at the first env reset). ``set_threads``
+    and ``CoverageRaster`` (when it picks the numba backend) call this first, so the order
+    of a program's thread settings and its first env step does not matter.
+    """
+    global _pool_started
+    if _pool_started:
+        return
+    threads = torch.get_num_threads()
+    _touch(np.zeros(1))
+    torch.set_num_threads(threads)
+    _pool_started = True
+
+
+@njit(parallel=True, cache=True)
+def _touch(x):
+    """The smallest parallel kernel: launching it starts the pool."""
+    for i in prange(x.shape[0]):
+        x[i] = 0.0
 
 
 @intrinsic

@@ -2,6 +2,9 @@
 
 import copy
 import math
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -220,3 +223,25 @@ def test_backend_choice_is_checked():
         resolve_backend("numba", torch.device("cuda"))
     with pytest.raises(ValueError, match="'jit'"):
         ExplorationEnv(num_envs=1, backend="jit")
+
+
+THREADS_PROBE = """
+import torch
+from mamecs.envs import ExplorationEnv, kernels
+torch.set_num_threads(1)
+if {numba_too}:
+    kernels.set_threads(1)
+env = ExplorationEnv(num_envs=4, n_agents_max=4, backend="numba")
+env.rand_step(env.reset())
+print(torch.get_num_threads())
+"""
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: nothing to undo")
+@pytest.mark.parametrize("numba_too", [False, True])
+def test_torch_thread_count_survives_the_first_kernel_launch(numba_too):
+    """numba's OpenMP pool, started by the first kernel or set_num_threads, used to reset
+    torch's thread count to one per core. A fresh process, since the pool starts once."""
+    probe = THREADS_PROBE.format(numba_too=numba_too)
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.split()[-1] == "1", out.stdout + out.stderr
