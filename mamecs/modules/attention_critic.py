@@ -107,7 +107,7 @@ class AgentLinear(nn.Module):
             flat = torch.addmm(
                 add.reshape(-1, self.out_features), x.reshape(-1, x.shape[-1]), weight.t()
             )
-            return flat.view(add.shape)
+            return flat if add.dim() == 2 else flat.view(add.shape)
         out = torch.einsum("...ni,noi->...no", x, weight)
         if add is not None:
             return out + add
@@ -118,9 +118,9 @@ class AgentLinear(nn.Module):
 
 
 def _leaky_relu(x: torch.Tensor) -> torch.Tensor:
-    """LeakyReLU, in place when no graph is recorded. Under autograd it is not: the layers'
-    outputs are views, and an in-place op on a view costs a copy of its base in backward."""
-    return F.leaky_relu(x, inplace=not torch.is_grad_enabled())
+    """LeakyReLU in place, except on a view under autograd: there an in-place op costs a copy
+    of the view's base in backward. A shared layer's output on 2-D rows is no view."""
+    return F.leaky_relu(x, inplace=not (torch.is_grad_enabled() and x._is_view()))
 
 
 def check_heads(hidden_dim: int, n_heads: int) -> None:
@@ -174,7 +174,8 @@ def fused_attention(
     bias = torch.zeros(allowed.shape, dtype=query.dtype, device=query.device)
     bias = bias.masked_fill_(anyone & ~allowed, float("-inf")).unsqueeze(-3)
     message = F.scaled_dot_product_attention(query, key, value, attn_mask=bias)
-    message = torch.where(anyone.unsqueeze(-3), message, 0.0)
+    keep = anyone.unsqueeze(-3).to(message.dtype)  # a product: several times cheaper than where
+    message = message * keep if torch.is_grad_enabled() else message.mul_(keep)
     return message.reshape(*batch, h, n, d)
 
 
@@ -215,7 +216,8 @@ def attention_entropies(
 
 
 class StateFeatures(NamedTuple):
-    """What ``AttentionCritic`` computes from the observations alone, ``[B, N, hid]`` each."""
+    """What ``AttentionCritic`` computes from the observations alone: ``[B * N, hid]`` each
+    with shared encoders, ``[B, N, hid]`` with per-slot ones."""
 
     sa_obs: torch.Tensor  # the observation columns of g's pre-activation, with its bias
     query: torch.Tensor  # W_q s_i, all heads
@@ -293,7 +295,7 @@ class AttentionCritic(nn.Module):
             module.grad_scale = 1.0 / self.n_agents if value else 1.0
 
     def state_features(self, obs: torch.Tensor) -> StateFeatures:
-        """The part of the forward pass that the actions do not touch, ``[B, N, hid]`` each.
+        """The part of the forward pass that the actions do not touch (``StateFeatures``).
 
         ``forward(obs, action, mask, state=critic.state_features(obs))`` equals
         ``forward(obs, action, mask)``; computing the features once serves several joint
@@ -301,12 +303,19 @@ class AttentionCritic(nn.Module):
         the stored actions and its policy baseline at sampled ones).
         """
         hid = self.hidden_dim
+        obs = self._rows(obs)
         s = _leaky_relu(self.state_encoder(obs))
         return StateFeatures(
             sa_obs=self.sa_encoder(obs, columns=slice(0, self.obs_dim)),
             query=self.query(s),
             head_state=self.q_fc1(s, columns=slice(0, hid)),
         )
+
+    def _rows(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` [..., N, F] as the rows [B * N, F] that shared layers take (per-slot layers
+        keep the slot dim): their outputs are then fresh tensors, which the activations can
+        overwrite in place even under autograd."""
+        return x.reshape(-1, x.shape[-1]) if self.shared_encoders else x
 
     def forward(
         self,
@@ -336,13 +345,12 @@ class AttentionCritic(nn.Module):
         mask = mask.to(torch.bool)
         if state is None:
             state = self.state_features(obs)
+        action = self._rows(action.to(obs.dtype))
         # g(o_j, a_j) over the concatenation [o_j, a_j], as the sum of its two column blocks.
-        e = self.sa_encoder(
-            action.to(obs.dtype), columns=slice(self.obs_dim, None), add=state.sa_obs
-        )
-        e = _leaky_relu(e)  # [B, N, hid]
+        e = self.sa_encoder(action, columns=slice(self.obs_dim, None), add=state.sa_obs)
+        e = _leaky_relu(e)  # [B * N, hid], or [B, N, hid] with per-slot encoders
 
-        def heads(x: torch.Tensor) -> torch.Tensor:  # [B, N, H*d] -> [B, H, N, d]
+        def heads(x: torch.Tensor) -> torch.Tensor:  # -> [B, H, N, d], a view
             return x.reshape(*batch, n, h, d).transpose(-3, -2)
 
         query, key = heads(state.query), heads(self.key(e))
@@ -357,10 +365,10 @@ class AttentionCritic(nn.Module):
             message = attention @ value
         else:
             message = fused_attention(query, key, value, allowed)
-        message = message.transpose(-3, -2).reshape(*batch, n, h * d)  # x_i
+        message = message.transpose(-3, -2).reshape(e.shape)  # x_i
         hidden = self.q_fc1(message, columns=slice(hid, None), add=state.head_state)
         hidden = _leaky_relu(hidden)
-        q_all = self.q_fc2(hidden) * mask[..., None]
+        q_all = self.q_fc2(hidden).view(*batch, n, self.action_dim) * mask[..., None]
         self.last_logit_penalty = (
             self._logit_penalty(logits, allowed.unsqueeze(-3), mask) if penalised else None
         )
