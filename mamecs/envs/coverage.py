@@ -4,8 +4,11 @@ Each environment keeps a G x G grid of cells over the map; a cell is covered onc
 of the cell has been inside some disc. A disc covers, in each grid row it crosses, one
 contiguous run of cells, so a stamp works row by row: the run's ends come from the circle's
 equation and are then checked with the same float64 inside test a cell-by-cell rasteriser
-uses, so the runs agree with it exactly; the cells are read and written as 8-byte words, a
-few words per disc row, instead of one index per cell. Every disc of every environment is
+uses, so the runs agree with it exactly. The torch layout keeps a byte per cell, read and
+written as 8-byte words, a few words per disc row, instead of one index per cell; the
+compiled (numba) layout keeps a bit per cell, a word or two per disc row, and is 8 times
+smaller (9.5 MiB instead of 76 MiB at 1024 environments, which is what the stamp and the
+observation patch spend their time reading). Every disc of every environment is
 stamped at once, with no Python loop over either, and the covered count is kept as a running
 total instead of being re-summed over the grid. The error of this raster against the exact
 ``geometry.union_area`` is measured in ``tests/envs/test_coverage.py`` and
@@ -63,16 +66,23 @@ class _DiscRows:
 class CoverageRaster:
     """Coverage grids for a batch of environments over the box (xmin, ymin, xmax, ymax).
 
-    State: ``cells`` [B, (G + 2 R) * S + 8 W] uint8, row-major with a row stride of S bytes (G
-    rounded up to whole words) and R blank rows above and below the map, so that every disc
-    row, even a stray disc's, has a row to read: 0 for an uncovered cell, the number of discs
-    that first covered it (>= 1) otherwise. Bytes outside the map are never set.
-    ``covered_cells`` [B] int64 is the running count of covered cells. Discs must be no
-    larger than ``max_radius``; a disc reaching past the box covers only the cells inside it.
+    State, in one of two layouts, both row-major with R blank rows above and below the map so
+    that every disc row, even a stray disc's, has a row to read; cells outside the map are
+    never set:
+
+    * torch backend, ``cells`` [B, (G + 2 R) * S + 8 W] uint8 with a row stride of S bytes
+      (G rounded up to whole words): 0 for an uncovered cell, the number of discs that first
+      covered it (>= 1) otherwise;
+    * numba backend, ``bits`` [B, (G + 2 R) * S'] int64 with S' words per row (G rounded up
+      to whole 64-bit words): bit c % 64 of word c // 64 of a row is cell c, set once covered.
+
+    ``covered_grid()`` reads either as [B, G, G] bool. ``covered_cells`` [B] int64 is the
+    running count of covered cells. Discs must be no larger than ``max_radius``; a disc
+    reaching past the box covers only the cells inside it.
 
     ``backend``: ``"torch"`` computes with whole-tensor ops (any device); ``"numba"`` with the
     compiled loops of ``mamecs.envs.kernels`` (CPU only, same results); ``"auto"`` picks numba
-    on a CPU.
+    on a CPU. ``set_backend`` moves a raster from one to the other.
     """
 
     def __init__(
@@ -114,8 +124,11 @@ class CoverageRaster:
         self.pad_rows, window_words = self._window(self.max_radius)
         self.row_stride = -(-g // _WORD) * _WORD
         self._words_per_env = (g + 2 * self.pad_rows) * self.row_stride // _WORD + window_words
-        row = self._words_per_env * _WORD
-        self.cells = zeros_on_huge_pages(self.num_envs * row, self.device).view(self.num_envs, row)
+        self.row_words = -(-g // kernels.WORD_BITS)  # of the compiled layout
+        self.cells: torch.Tensor | None = None
+        self.bits: torch.Tensor | None = None
+        self._stamp_scratch: tuple[np.ndarray, np.ndarray] | None = None  # compiled stamp's
+        self._allocate()
         self.covered_cells = torch.zeros(self.num_envs, dtype=torch.int64, device=self.device)
         # Cell-center heights of the padded rows, as a cell-by-cell rasteriser computes them;
         # rows off the map are infinitely far, so no disc has a run there.
@@ -129,7 +142,50 @@ class CoverageRaster:
         env = torch.arange(self.num_envs, device=self.device)
         self._env_words = env[:, None, None] * self._words_per_env  # [B, 1, 1]
         self._layouts: dict[float, _Layout] = {}
-        self._large_counts = False  # some cell may hold more claims than the compiled stamp's
+
+    def _allocate(self) -> None:
+        """Zeroed storage of ``backend``'s layout (the other one is dropped)."""
+        b, rows = self.num_envs, self.resolution + 2 * self.pad_rows
+        if self.backend == "numba":
+            words = rows * self.row_words
+            self.cells = None
+            self.bits = zeros_on_huge_pages(b * words * 8, self.device).view(torch.int64)
+            self.bits = self.bits.view(b, words)
+        else:
+            row = self._words_per_env * _WORD
+            self.bits = None
+            self.cells = zeros_on_huge_pages(b * row, self.device).view(b, row)
+
+    def set_backend(self, backend: str) -> None:
+        """Moves the raster to ``backend``'s layout (``CoverageRaster``), keeping its coverage;
+        the claim counts of the torch layout become 1 (only whether a cell is covered lasts
+        beyond a stamp)."""
+        backend = resolve_backend(backend, self.device)
+        if backend == self.backend:
+            return
+        covered = self.covered_grid()
+        self.backend = backend
+        if backend == "numba":
+            start_threads()
+        self._allocate()
+        self.load_grid(covered)
+
+    def load_grid(self, covered: torch.Tensor) -> None:
+        """Sets the covered cells of every environment to ``covered`` [B, G, G] bool (row = y,
+        column = x), ``covered_cells`` with them: a scripted scenario's starting map."""
+        b, g, pad = self.num_envs, self.resolution, self.pad_rows
+        if tuple(covered.shape) != (b, g, g):
+            raise ValueError(f"covered must have shape {(b, g, g)}, got {tuple(covered.shape)}")
+        covered = covered.to(device=self.device, dtype=torch.bool)
+        self.covered_cells.copy_(covered.sum((1, 2)))
+        if self.backend == "torch":
+            self.cells.zero_()
+            self._map_cells().copy_(covered.to(torch.uint8))
+            return
+        rows = np.zeros((b, g + 2 * pad, self.row_words * kernels.WORD_BITS), dtype=np.uint8)
+        rows[:, pad : pad + g, :g] = covered.numpy()
+        packed = np.packbits(rows, axis=-1, bitorder="little").view(np.int64)
+        self.bits.copy_(torch.from_numpy(packed.reshape(b, -1)))
 
     # ------------------------------------------------------------------ queries
     @property
@@ -142,15 +198,28 @@ class CoverageRaster:
         """Covered fraction of the map per environment, [B]."""
         return self.covered_cells.to(torch.float32) * (self.cell_area / self.map_area)
 
-    def map_cells(self) -> torch.Tensor:
-        """A view of every environment's map cells, [B, G, G] uint8, row = y, column = x."""
+    def _map_cells(self) -> torch.Tensor:
+        """The torch layout's map cells as a view, [B, G, G] uint8, row = y, column = x."""
         g, s = self.resolution, self.row_stride
         first = self.pad_rows * s
         return self.cells[:, first : first + g * s].view(self.num_envs, g, s)[..., :g]
 
+    def covered_grid(self, env: int | None = None) -> torch.Tensor:
+        """The covered cells as bool images, row = y, column = x: [B, G, G], or [G, G] for
+        one ``env``. A copy, in either layout."""
+        if self.backend == "torch":
+            cells = self._map_cells()
+            return (cells if env is None else cells[env]).to(torch.bool)
+        g, pad = self.resolution, self.pad_rows
+        bits = self.bits if env is None else self.bits[env : env + 1]
+        rows = bits.numpy().view(np.uint8).reshape(bits.shape[0], g + 2 * pad, -1)
+        cells = np.unpackbits(rows[:, pad : pad + g], axis=-1, count=g, bitorder="little")
+        grid = torch.from_numpy(cells).to(torch.bool)
+        return grid if env is None else grid[0]
+
     def grid(self, env: int = 0) -> torch.Tensor:
         """The covered cells of one environment as a [G, G] bool image, row = y, column = x."""
-        return self.map_cells()[env].to(torch.bool)
+        return self.covered_grid(env)
 
     def known_around(self, centers: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         """Whether the points of a square grid around each center lie in a covered cell or
@@ -165,7 +234,7 @@ class CoverageRaster:
             p = offsets.numel()
             out = torch.empty(b, n, p * p, dtype=torch.uint8)
             kernels.known_around(
-                self.cells.numpy(),
+                self.bit_words(),
                 centers.detach().contiguous().numpy(),
                 offsets.detach().contiguous().numpy(),
                 xmin,
@@ -174,7 +243,7 @@ class CoverageRaster:
                 self.cell_height,
                 g,
                 self.pad_rows,
-                self.row_stride,
+                self.row_words,
                 out.numpy(),
             )
             return out.view(torch.bool).view(b, n, p, p)
@@ -188,16 +257,20 @@ class CoverageRaster:
         known = self.cells.gather(1, index).view(b, n, offsets.numel(), -1).to(torch.bool)
         return known.logical_or_(row_off[..., :, None] | col_off[..., None, :])
 
+    def bit_words(self) -> np.ndarray:
+        """The compiled layout's words as the uint64 array the kernels take (a view)."""
+        return self.bits.numpy().view(np.uint64)
+
     # ------------------------------------------------------------------ updates
     def reset(self, mask: torch.Tensor | None = None) -> None:
         """Clears the environments where ``mask`` [B] is True (all when None)."""
+        state = self.cells if self.bits is None else self.bits
         if mask is None:
-            self.cells.zero_()
+            state.zero_()
             self.covered_cells.zero_()
-            self._large_counts = False
             return
         mask = mask.to(device=self.device, dtype=torch.bool).reshape(self.num_envs)
-        self.cells.masked_fill_(mask[:, None], 0)
+        state.masked_fill_(mask[:, None], 0)
         self.covered_cells.masked_fill_(mask, 0)
 
     def stamp(
@@ -213,11 +286,8 @@ class CoverageRaster:
         b, n = centers.shape[:2]
         if n > _MAX_CLAIMS:
             raise ValueError(f"at most {_MAX_CLAIMS} discs per environment, got {n}")
-        if self.backend == "numba" and n <= kernels.MAX_DISCS and not self._large_counts:
+        if self.backend == "numba":
             return self._stamp_compiled(centers, active, radius)
-        # The compiled stamp flags this call's claims in the count byte, so it needs every
-        # stored count below the flag: after a stamp of more discs, the torch path stays.
-        self._large_counts |= n > kernels.MAX_DISCS
         rows = self._disc_rows(centers, active, radius)
         before = self._read(rows)  # [B*N*R, W]
         fresh = rows.inside.bitwise_and_(_zero_bytes(before))
@@ -234,9 +304,15 @@ class CoverageRaster:
         return (new_cells * area).to(centers.dtype), (seen_cells * area).to(centers.dtype)
 
     def _stamp_compiled(
-        self, centers: torch.Tensor, active: torch.Tensor, radius: float
+        self,
+        centers: torch.Tensor,
+        active: torch.Tensor,
+        radius: float,
+        bits: np.ndarray | None = None,
+        covered: np.ndarray | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``stamp`` through ``kernels.stamp_discs``, with ``_disc_rows``'s constants."""
+        """``stamp`` through ``kernels.stamp_discs``, with ``_disc_rows``'s constants, into
+        the raster's state or the given ``bits`` and ``covered`` arrays."""
         self._check_discs(centers, active, radius)
         centers, active = centers.detach(), active.detach()
         if not bool(torch.isfinite(centers).all(-1).logical_or_(~active).all()):
@@ -245,14 +321,21 @@ class CoverageRaster:
         b, n = centers.shape[:2]
         new_cells = np.empty((b, n))
         seen_cells = np.empty((b, n))
+        if self._stamp_scratch is None:  # zero, and left zero by every stamp
+            chunks, words = min(self.num_envs, kernels.STAMP_CHUNKS), self.bits.shape[1]
+            self._stamp_scratch = (
+                np.zeros((chunks, 2 * words), np.uint64),
+                np.zeros((chunks, words * kernels.WORD_BITS), np.uint16),
+            )
         kernels.stamp_discs(
-            self.cells.view(torch.int64).numpy().view(np.uint64),
-            self.covered_cells.numpy(),
+            self.bit_words() if bits is None else bits,
+            self.covered_cells.numpy() if covered is None else covered,
             centers.contiguous().numpy(),
             active.contiguous().numpy(),
             self._grid(radius),
             new_cells,
             seen_cells,
+            *self._stamp_scratch,
         )
         area = self.cell_area
         new_area = torch.from_numpy(new_cells).mul_(area).to(centers.dtype)
@@ -265,7 +348,7 @@ class CoverageRaster:
             g=g,
             pad=pad,
             n_rows=self._window(radius)[0],
-            row_stride=self.row_stride,
+            row_words=self.row_words,
             row_y=self._row_y.numpy(),
             first_shift=pad - 1.5 - (ymin + radius) / ch,
             inv_ch=1.0 / ch,
@@ -279,6 +362,9 @@ class CoverageRaster:
 
     def seen_area(self, centers: torch.Tensor, active: torch.Tensor, radius: float) -> torch.Tensor:
         """Area of each disc [B, N] already covered, without covering anything."""
+        if self.backend == "numba":  # a stamp into scratch copies: not on the hot path
+            bits, covered = self.bit_words().copy(), self.covered_cells.numpy().copy()
+            return self._stamp_compiled(centers, active, radius, bits, covered)[1]
         b, n = centers.shape[:2]
         rows = self._disc_rows(centers, active, radius)
         fresh = rows.inside & _zero_bytes(self._read(rows))

@@ -508,7 +508,7 @@ class ExplorationEnv(EnvBase):
             self.active.numpy(),
             self.obstacles.numpy(),
             self.obstacle_active.numpy(),
-            raster.cells.numpy(),
+            raster.bit_words(),
             self._patch_offsets.numpy(),
             f32(cfg.map_size),
             f32(cfg.max_speed),
@@ -523,7 +523,7 @@ class ExplorationEnv(EnvBase):
             raster.cell_height,
             raster.resolution,
             raster.pad_rows,
-            raster.row_stride,
+            raster.row_words,
             out.numpy(),
         )
         return out

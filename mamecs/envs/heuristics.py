@@ -197,7 +197,7 @@ class FrontierPolicy:
     # ------------------------------------------------------------------ targets
     def covered_map(self) -> torch.Tensor:
         """1.0 where the raster's cell is covered, else 0.0, [B, 1, G, G] (row = y)."""
-        return (self._map_cells() > 0).to(torch.float32)
+        return self.env.raster.covered_grid()[:, None].to(torch.float32)
 
     def frontier(self, covered: torch.Tensor | None = None) -> torch.Tensor:
         """Which coarse cells are still targets, [B, T] bool (T = coarse**2); ``covered`` is
@@ -409,10 +409,6 @@ class FrontierPolicy:
         return best // (leaves // first)
 
     # ------------------------------------------------------------------ helpers
-    def _map_cells(self) -> torch.Tensor:
-        """The raster's cells, [B, 1, G, G] (row = y, col = x)."""
-        return self.env.raster.map_cells()[:, None]
-
     def _nearest(
         self, points: torch.Tensor, valid: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -7,17 +7,18 @@ temporaries, the environments split across threads. Each kernel is the counterpa
 code that stays the reference, and the code used on other devices;
 ``tests/envs/test_kernels.py`` checks each pair on the same inputs:
 
-* ``stamp_discs`` <-> ``CoverageRaster.stamp``: the same cells, counts and seen areas, and new
-  areas equal up to the order of a float64 sum;
+* ``stamp_discs`` <-> ``CoverageRaster.stamp``: the same covered cells, counts and seen
+  areas, and new areas equal up to the order of a float64 sum;
 * ``known_around`` <-> ``CoverageRaster.known_around``: equal;
 * ``advance_bodies`` <-> ``ExplorationEnv._contact_force``, ``_integrate``, ``_collisions``;
 * ``observe`` <-> ``ExplorationEnv._observe``.
 
-The arithmetic follows the torch code's order and precision (float64 for the raster's inside
-test, float32 for the bodies), so the raster agrees bit for bit. Physics agrees to float32
-rounding only: torch's vectorised ``norm`` and ``softplus`` round differently from libm, and
-the stiff contact forces amplify those differences over an episode, so the two backends'
-trajectories part while their statistics agree.
+The compiled raster keeps one bit per cell (``CoverageRaster``'s compiled layout), the torch
+one a byte; the arithmetic follows the torch code's order and precision (float64 for the
+raster's inside test, float32 for the bodies), so the covered cells agree exactly. Physics
+agrees to float32 rounding only: torch's vectorised ``norm`` and ``softplus`` round
+differently from libm, and the stiff contact forces amplify those differences over an
+episode, so the two backends' trajectories part while their statistics agree.
 """
 
 from __future__ import annotations
@@ -33,18 +34,10 @@ from numba import njit, prange
 from numba.core import cgutils, types
 from numba.extending import intrinsic
 
-# Byte-lane constants of a uint64 word holding 8 cells.
 _ALL = np.uint64(0xFFFFFFFFFFFFFFFF)
-_LOW7 = np.uint64(0x7F7F7F7F7F7F7F7F)
-_HIGH = np.uint64(0x8080808080808080)
-_ONES = np.uint64(0x0101010101010101)
-_U8 = np.uint64(8)
-_U7 = np.uint64(7)
-_U56 = np.uint64(56)
-# A cell claimed during a stamp carries this flag beside its claim count; the count must
-# stay below it, so a stamp of more discs per environment takes the torch path.
-CLAIM_FLAG = 0x80
-MAX_DISCS = CLAIM_FLAG - 1
+_ONE = np.uint64(1)
+WORD_BITS = 64  # cells per word of the compiled raster
+STAMP_CHUNKS = 64  # the stamp's environments are split in this many chunks, at most
 BACKENDS = ("auto", "torch", "numba")
 
 
@@ -55,7 +48,7 @@ class RasterGrid(NamedTuple):
     g: int  # cells per side
     pad: int  # blank rows above and below the map
     n_rows: int  # rows a disc may cross
-    row_stride: int  # bytes per row
+    row_words: int  # words per row of the compiled (bit) raster
     row_y: np.ndarray  # [G + 2 pad] float64, cell-center heights (inf off the map)
     first_shift: float  # a disc's first row is ceil(y * inv_ch + first_shift)
     inv_ch: float
@@ -143,6 +136,31 @@ def _prefetch(typingctx, array, index):
     return types.void(array, index), codegen
 
 
+@intrinsic
+def _popcount(typingctx, word):
+    """The number of set bits of a uint64 (LLVM's ``ctpop``: one instruction on x86-64)."""
+
+    def codegen(context, builder, signature, args):
+        count = builder.module.declare_intrinsic("llvm.ctpop", [ir.IntType(64)])
+        return builder.call(count, [args[0]])
+
+    return types.uint64(types.uint64), codegen
+
+
+@intrinsic
+def _lowest_bit(typingctx, word):
+    """The index of the lowest set bit of a nonzero uint64 (LLVM's ``cttz``)."""
+
+    def codegen(context, builder, signature, args):
+        i64, i1 = ir.IntType(64), ir.IntType(1)
+        count = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(i64, [i64, i1]), "llvm.cttz.i64"
+        )
+        return builder.call(count, [args[0], ir.Constant(i1, 1)])  # 1: zero is not an input
+
+    return types.uint64(types.uint64), codegen
+
+
 @njit(inline="always", boundscheck=False, cache=True)
 def _run(x, y, row_y, column, grid):
     """First and last column of the cells of one grid row inside the disc; (1, 0) if none.
@@ -171,9 +189,9 @@ def _run(x, y, row_y, column, grid):
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _byte_mask(first_byte, last_byte):
-    """A word with 0xFF in bytes first_byte..last_byte (0 <= first <= last <= 7)."""
-    return (_ALL << (_U8 * np.uint64(first_byte))) & (_ALL >> (_U8 * np.uint64(7 - last_byte)))
+def _bits(first, last):
+    """A word with bits first..last set (0 <= first <= last <= 63)."""
+    return (_ALL << np.uint64(first)) & (_ALL >> np.uint64(63 - last))
 
 
 @njit(inline="always", boundscheck=False, cache=True)
@@ -189,42 +207,59 @@ def _first_row(x, y, grid):
 
 @njit(inline="always", boundscheck=False, cache=True)
 def _prefetch_discs(env, centers, active, grid):
-    """Prefetches the words of ``env`` around the centers of the ``active`` discs, a line
-    per candidate row: what ``stamp_discs`` will read for this environment."""
+    """Prefetches the lines of ``env`` under the ``active`` discs' rows: what
+    ``stamp_discs`` will read for this environment."""
     for d in range(active.shape[0]):
         if active[d]:
             first, column = _first_row(np.float64(centers[d, 0]), np.float64(centers[d, 1]), grid)
             if first >= 0:
-                cell = int(min(max(column, 0.0), grid.g - 1.0))
-                for r in range(first, first + grid.n_rows):
-                    _prefetch(env, (r * grid.row_stride + cell) >> 3)
+                word = int(min(max(column, 0.0), grid.g - 1.0)) >> 6
+                for r in range(first, first + grid.n_rows, 2):  # two rows a line, as a rule
+                    _prefetch(env, r * grid.row_words + word)
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _disc_words(x, y, grid, r, column):
+    """Row r's run of the disc at (x, y) as (first word, last word, lo, hi) cells; an empty
+    run has last word < first word."""
+    lo, hi = _run(x, y, grid.row_y[r], column, grid)
+    if hi < lo:
+        return 0, -1, lo, hi
+    return lo >> 6, hi >> 6, lo, hi
 
 
 @njit(parallel=True, boundscheck=False, cache=True)
-def stamp_discs(words, covered, centers, active, grid, new_cells, seen_cells):
-    """``CoverageRaster.stamp`` on the raster's words [B, words] uint64; writes the cells each
-    disc [B, N] covers first (a cell claimed by k discs counts 1/k to each) and had seen.
+def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scratch, claims):
+    """``CoverageRaster.stamp`` on the compiled raster ``bits`` [B, words] uint64 (a bit per
+    cell); writes the cells each disc [B, N] covers first (a cell claimed by k discs counts
+    1/k to each) and had seen.
 
-    ``grid``: the raster's constants for this radius (``RasterGrid``).
+    ``grid``: the raster's constants for this radius (``RasterGrid``). ``scratch``
+    [STAMP_CHUNKS, 2 * words] uint64 and ``claims`` [STAMP_CHUNKS, words * 64] uint16 are
+    zero and left zero: one row per chunk of environments, kept by the caller so that no
+    call zeroes megabytes.
 
-    A run's words are read and written whole: a word whose run bytes are all covered is left
-    alone, and in the others every uncovered or just-claimed byte takes one more claim and the
-    claim flag. Discs that share a cell are rare (the bodies repel), so their 1/k shares are
-    only worked out, byte by byte, in an environment where one was seen. The flags are then
-    cleared, leaving each newly covered cell holding its number of claims.
+    Each disc row is one run of cells, a word or two of the raster. The discs' fresh
+    cells (inside and not covered before this call) are gathered in a scratch bitmap and
+    only then added to the raster, so that every disc sees the coverage from before the
+    call, as the torch stamp does. A second bitmap marks the cells claimed twice or more;
+    only those are counted, cell by cell, for their 1/k shares.
     """
     b, n = active.shape
-    n_rows, row_stride, row_y = grid.n_rows, grid.row_stride, grid.row_y
-    chunks = min(b, 64)  # a scratch list per chunk of environments, not per environment
-    width = (int(2.0 * math.sqrt(grid.r2) * grid.inv_cw) + 3) // 8 + 2  # words a run touches
+    n_rows, row_words = grid.n_rows, grid.row_words
+    chunks = min(b, STAMP_CHUNKS)
+    width = (int(2.0 * math.sqrt(grid.r2) * grid.inv_cw) + 3) // 64 + 2  # words a run touches
     for chunk in prange(chunks):
-        claimed = np.empty(n * n_rows * width, np.int64)
+        words = bits.shape[1]
+        claimed = scratch[chunk, :words]  # this call's fresh cells of the environment
+        again = scratch[chunk, words:]  # those claimed more than once
+        touched = np.empty(n * n_rows * width, np.int64)
         last = (chunk + 1) * b // chunks - 1
         for e in range(chunk * b // chunks, last + 1):
             if e < last:
-                _prefetch_discs(words[e + 1], centers[e + 1], active[e + 1], grid)
-            env = words[e]
-            n_claimed = 0
+                _prefetch_discs(bits[e + 1], centers[e + 1], active[e + 1], grid)
+            env = bits[e]
+            n_touched = 0
             shared = False
             for d in range(n):
                 new_cells[e, d] = 0.0
@@ -236,55 +271,65 @@ def stamp_discs(words, covered, centers, active, grid, new_cells, seen_cells):
                 inside = 0
                 fresh = np.uint64(0)
                 for r in range(first, first + n_rows):
-                    lo, hi = _run(x, y, row_y[r], column, grid)
-                    if hi < lo:
-                        continue
-                    inside += hi - lo + 1
-                    start, stop = r * row_stride + lo, r * row_stride + hi
-                    for w in range(start >> 3, (stop >> 3) + 1):
-                        run = _byte_mask(max(start - 8 * w, 0), min(stop - 8 * w, 7))
-                        v = env[w]
-                        uncovered = ~(((v & _LOW7) + _LOW7) | v | _LOW7)  # 0x80 where 0
-                        claim = (uncovered | v) & _HIGH & run
-                        if claim == 0:
+                    w0, w1, lo, hi = _disc_words(x, y, grid, r, column)
+                    inside += max(hi - lo + 1, 0)
+                    for w in range(w0, w1 + 1):
+                        i = r * row_words + w
+                        new = _bits(max(lo - 64 * w, 0), min(hi - 64 * w, 63)) & ~env[i]
+                        if new == 0:
                             continue
-                        if v & _HIGH & run:
+                        seen = claimed[i]
+                        if new & seen:
+                            again[i] |= new & seen
                             shared = True
-                        ones = claim >> _U7
-                        fresh += (ones * _ONES) >> _U56
-                        env[w] = (v | claim) + ones
-                        claimed[n_claimed] = w
-                        n_claimed += 1
+                        if seen == 0:
+                            touched[n_touched] = i
+                            n_touched += 1
+                        claimed[i] = seen | new
+                        fresh += _popcount(new)
                 new_cells[e, d] = np.float64(fresh)
                 seen_cells[e, d] = np.float64(inside) - np.float64(fresh)
             if shared:
-                _share_claims(env.view(np.uint8), centers[e], active[e], grid, new_cells[e])
-            total = 0.0
-            for d in range(n):
-                total += new_cells[e, d]
-            for i in range(n_claimed):
-                env[claimed[i]] &= ~_HIGH
-            covered[e] += np.int64(round(total))
+                _share_claims(env, again, claims[chunk], centers[e], active[e], grid, new_cells[e])
+            total = np.uint64(0)
+            for t in range(n_touched):
+                i = touched[t]
+                total += _popcount(claimed[i])
+                env[i] |= claimed[i]
+                claimed[i] = 0
+                again[i] = 0
+            covered[e] += np.int64(total)
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _share_claims(cells, centers, active, grid, new_cells):
-    """Takes from each disc [N] of one environment the surplus 1 - 1/k of every cell that k
-    discs claimed in this stamp (flagged bytes hold 0x80 + k)."""
-    n_rows, row_stride, row_y = grid.n_rows, grid.row_stride, grid.row_y
-    for d in range(active.shape[0]):
-        x, y = np.float64(centers[d, 0]), np.float64(centers[d, 1])
-        first, column = _first_row(x, y, grid)
-        if not active[d] or first < 0:
-            continue
-        surplus = 0.0
-        for r in range(first, first + n_rows):
-            lo, hi = _run(x, y, row_y[r], column, grid)
-            for c in range(r * row_stride + lo, r * row_stride + hi + 1):
-                v = cells[c]
-                if v > CLAIM_FLAG + 1:
-                    surplus += 1.0 - 1.0 / (v - CLAIM_FLAG)
-        new_cells[d] -= surplus
+def _share_claims(env, again, claims, centers, active, grid, new_cells):
+    """Takes from each disc [N] of one environment the surplus 1 - 1/k of every fresh cell
+    that k >= 2 discs claimed (the bits of ``again``); ``claims`` [cells] uint16 is zero
+    scratch, left zero."""
+    n_rows, row_words = grid.n_rows, grid.row_words
+    for stage in range(3):  # count the claims, share them, clear the counts
+        for d in range(active.shape[0]):
+            x, y = np.float64(centers[d, 0]), np.float64(centers[d, 1])
+            first, column = _first_row(x, y, grid)
+            if not active[d] or first < 0:
+                continue
+            surplus = 0.0
+            for r in range(first, first + n_rows):
+                w0, w1, lo, hi = _disc_words(x, y, grid, r, column)
+                for w in range(w0, w1 + 1):
+                    i = r * row_words + w
+                    new = _bits(max(lo - 64 * w, 0), min(hi - 64 * w, 63)) & ~env[i] & again[i]
+                    while new != 0:
+                        cell = i * 64 + np.int64(_lowest_bit(new))
+                        new &= new - _ONE
+                        if stage == 0:
+                            claims[cell] += 1
+                        elif stage == 1:
+                            surplus += 1.0 - 1.0 / np.float64(claims[cell])
+                        else:
+                            claims[cell] = 0
+            if stage == 1:
+                new_cells[d] -= surplus
 
 
 @njit(inline="always", boundscheck=False, cache=True)
@@ -296,7 +341,7 @@ def _cell(center, offset, origin, width, g):
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _patch(env, cx, cy, offsets, x0, y0, fcw, fch, g, pad, row_stride, cols, out, at):
+def _patch(env, cx, cy, offsets, x0, y0, fcw, fch, g, pad, row_words, cols, out, at):
     """Writes into ``out[at : at + P * P]`` 1 where the patch point is known (covered or off
     the map), else 0; ``cols`` [P] is scratch."""
     p = offsets.shape[0]
@@ -304,30 +349,25 @@ def _patch(env, cx, cy, offsets, x0, y0, fcw, fch, g, pad, row_stride, cols, out
         cols[j] = _cell(cx, offsets[j], x0, fcw, g)
     for i in range(p):
         row = _cell(cy, offsets[i], y0, fch, g)
-        base = (row + pad) * row_stride
+        base = (row + pad) * row_words
         for j in range(p):
-            known = row < 0 or cols[j] < 0 or env[base + cols[j]] != 0
+            c = cols[j]
+            known = row < 0 or c < 0 or (env[base + (c >> 6)] >> np.uint64(c & 63)) & _ONE
             out[at + i * p + j] = 1 if known else 0
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _prefetch_patch(env, cx, cy, offsets, x0, y0, fcw, fch, g, pad, row_stride):
-    """Prefetches the lines of ``env`` that ``_patch`` will read around (cx, cy)."""
-    p = offsets.shape[0]
-    first = max(_cell(cx, offsets[0], x0, fcw, g), 0)
-    last = _cell(cx, offsets[p - 1], x0, fcw, g)
-    last = g - 1 if last < 0 else last
-    for i in range(p):
+def _prefetch_patch(env, cy, offsets, y0, fch, g, pad, row_words):
+    """Prefetches the lines of ``env`` that ``_patch`` will read around height cy: a whole
+    row is half a line."""
+    for i in range(offsets.shape[0]):
         row = _cell(cy, offsets[i], y0, fch, g)
         if row >= 0:
-            base = (row + pad) * row_stride
-            for c in range(first, last, 64):  # a line holds 64 cells
-                _prefetch(env, base + c)
-            _prefetch(env, base + last)
+            _prefetch(env, (row + pad) * row_words)
 
 
 @njit(parallel=True, boundscheck=False, cache=True)
-def known_around(cells, centers, offsets, xmin, ymin, cw, ch, g, pad, row_stride, out):
+def known_around(bits, centers, offsets, xmin, ymin, cw, ch, g, pad, row_words, out):
     """``CoverageRaster.known_around`` into ``out`` [B, N, P * P] uint8: whether the point
     ``center + (offsets[j], offsets[i])`` lies in a covered cell or off the map."""
     b, n = centers.shape[:2]
@@ -336,7 +376,7 @@ def known_around(cells, centers, offsets, xmin, ymin, cw, ch, g, pad, row_stride
         cols = np.empty(offsets.shape[0], np.int64)
         for a in range(n):
             _patch(
-                cells[e],
+                bits[e],
                 centers[e, a, 0],
                 centers[e, a, 1],
                 offsets,
@@ -346,7 +386,7 @@ def known_around(cells, centers, offsets, xmin, ymin, cw, ch, g, pad, row_stride
                 fch,
                 g,
                 pad,
-                row_stride,
+                row_words,
                 cols,
                 out[e, a],
                 0,
@@ -525,7 +565,7 @@ def observe(
     active,
     obstacles,
     obstacle_active,
-    cells,
+    bits,
     offsets,
     scale,
     max_speed,
@@ -540,7 +580,7 @@ def observe(
     ch,
     g,
     pad,
-    row_stride,
+    row_words,
     out,
 ):
     """``ExplorationEnv._observe`` into ``out`` [B, N, D] float32: own state, trail, the k
@@ -561,9 +601,8 @@ def observe(
         if e + 1 < b:  # the next environment of this thread's share, as a rule
             for i in range(n):
                 if active[e + 1, i]:
-                    cx, cy = pos[e + 1, i, 0], pos[e + 1, i, 1]
                     _prefetch_patch(
-                        cells[e + 1], cx, cy, offsets, x0, y0, fcw, fch, g, pad, row_stride
+                        bits[e + 1], pos[e + 1, i, 1], offsets, y0, fch, g, pad, row_words
                     )
         for i in range(n):
             row = out[e, i]
@@ -602,6 +641,6 @@ def observe(
             at = _nearest_block(
                 row, at, order, k_obstacles, rx, ry, visual_range, None, i, max_speed
             )
-            _patch(cells[e], px, py, offsets, x0, y0, fcw, fch, g, pad, row_stride, cols, patch, 0)
+            _patch(bits[e], px, py, offsets, x0, y0, fcw, fch, g, pad, row_words, cols, patch, 0)
             for c in range(patch_cells):
                 row[at + c] = patch[c]

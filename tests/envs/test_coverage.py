@@ -141,10 +141,10 @@ def test_environments_are_independent_and_partial_reset_clears_only_its_own():
         for b, raster in enumerate(alone):
             new_b, seen_b = raster.stamp(walks[t, b : b + 1], active[b : b + 1], R)
             assert torch.equal(new[b : b + 1], new_b) and torch.equal(seen[b : b + 1], seen_b)
-    kept = batched.cells.clone()
+    kept = batched.covered_grid()
     batched.reset(torch.tensor([False, True, False]))
     assert batched.covered_cells[1] == 0 and not batched.grid(1).any()
-    assert torch.equal(batched.cells[[0, 2]], kept[[0, 2]])
+    assert torch.equal(batched.covered_grid()[[0, 2]], kept[[0, 2]])
     assert torch.equal(
         batched.covered_cells[[0, 2]], torch.stack([r.covered_cells[0] for r in alone])[[0, 2]]
     )

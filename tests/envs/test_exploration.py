@@ -187,7 +187,7 @@ def test_partial_reset_leaves_the_other_environments_untouched(backend):
     gen = torch.Generator().manual_seed(2)
     out = play(env, lambda e: random_actions(e, gen), 10)
     kept = {k: v.clone() for k, v in vars(env).items() if isinstance(v, torch.Tensor)}
-    cells = env.raster.cells.clone()
+    cells = env.raster.covered_grid()
     reset = out.clone()
     reset.set("_reset", torch.tensor([[False], [True], [False]]))
     fresh = env.reset(reset)
@@ -197,7 +197,7 @@ def test_partial_reset_leaves_the_other_environments_untouched(backend):
         now = getattr(env, name)
         if now.shape[:1] == (3,):
             assert torch.equal(now[[0, 2]], value[[0, 2]]), name
-    assert torch.equal(env.raster.cells[[0, 2]], cells[[0, 2]])
+    assert torch.equal(env.raster.covered_grid()[[0, 2]], cells[[0, 2]])
     assert torch.equal(fresh["agents", "observation"][[0, 2]], out["agents", "observation"][[0, 2]])
 
 

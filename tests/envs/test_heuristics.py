@@ -57,12 +57,13 @@ def test_auction_gives_a_contested_target_to_the_nearer_agent():
     env = make_env(num_envs=1)
     policy = FrontierPolicy(env, coarse=16, claim_radius=0.0)
     env.reset()
-    cells = policy._map_cells()  # a view of the raster: [1, 1, G, G], row = y, col = x
-    cells.fill_(1)  # everything covered but two coarse cells: A left of B, same row
+    cells = torch.ones(1, RES, RES, dtype=torch.bool)  # row = y, col = x
+    # Everything covered but two coarse cells: A left of B, same row.
     per = RES // 16
     row, col_a, col_b = 8, 4, 12
-    cells[0, 0, row * per : (row + 1) * per, col_a * per : (col_a + 1) * per] = 0
-    cells[0, 0, row * per : (row + 1) * per, col_b * per : (col_b + 1) * per] = 0
+    cells[0, row * per : (row + 1) * per, col_a * per : (col_a + 1) * per] = False
+    cells[0, row * per : (row + 1) * per, col_b * per : (col_b + 1) * per] = False
+    env.raster.load_grid(cells)
     target_a, target_b = row * 16 + col_a, row * 16 + col_b
     env.active[:] = torch.tensor([[True, True, False, False]])
     env.vel.zero_()

@@ -12,7 +12,7 @@ import torch
 from mamecs.envs.config import ExplorationConfig
 from mamecs.envs.coverage import CoverageRaster
 from mamecs.envs.exploration import ExplorationEnv
-from mamecs.envs.kernels import MAX_DISCS, resolve_backend
+from mamecs.envs.kernels import resolve_backend
 
 RASTERS = [  # (envs, discs, resolution, largest radius, box)
     (48, 16, 256, 0.04, (0.0, 0.0, 1.0, 1.0)),
@@ -44,13 +44,13 @@ def test_stamp_and_patch_equal_the_torch_raster(envs, discs, resolution, radius,
         r = radius * (0.3 + 0.7 * torch.rand((), generator=gen).item())
         new_ref, seen_ref = reference.stamp(centers, active, r)
         new, seen = compiled.stamp(centers, active, r)
-        assert torch.equal(compiled.cells, reference.cells)
+        assert torch.equal(compiled.covered_grid(), reference.covered_grid())
         assert torch.equal(compiled.covered_cells, reference.covered_cells)
         torch.testing.assert_close(new, new_ref, rtol=0, atol=1e-7)
         assert torch.equal(seen, seen_ref)
         patch = compiled.known_around(centers, offsets)
         assert torch.equal(patch, reference.known_around(centers, offsets))
-        shared += int((reference.map_cells() > 1).sum())
+        shared += int((reference._map_cells() > 1).sum())  # claims, in the torch layout
     assert shared > 0  # the 1/k shares were exercised
 
 
@@ -62,13 +62,12 @@ def test_a_cell_on_the_circle_is_inside():
     assert torch.equal(
         compiled.stamp(center, active, 1 / 16)[0], reference.stamp(center, active, 1 / 16)[0]
     )
-    assert torch.equal(compiled.cells, reference.cells)
+    assert torch.equal(compiled.covered_grid(), reference.covered_grid())
 
 
-@pytest.mark.parametrize("stacked", [MAX_DISCS, MAX_DISCS + 3])
+@pytest.mark.parametrize("stacked", [3, 200])
 def test_stacked_claims_stay_exact(stacked):
-    """Up to MAX_DISCS discs may claim one cell in a compiled stamp; after a stamp of more
-    (the torch path, counts above the compiled stamp's flag) the torch path stays."""
+    """Many discs claiming the same cells at once share them 1/k each, as in the torch stamp."""
     reference, compiled = twin_rasters(2, 32, 0.05, (0.0, 0.0, 1.0, 1.0))
     centers = torch.full((2, stacked, 2), 0.5)
     active = torch.ones(2, stacked, dtype=torch.bool)
@@ -77,9 +76,28 @@ def test_stacked_claims_stay_exact(stacked):
         new_ref, seen_ref = reference.stamp(discs, active[:, : discs.shape[1]], 0.05)
         torch.testing.assert_close(new, new_ref, rtol=0, atol=1e-9)
         assert torch.equal(seen, seen_ref)
-        assert torch.equal(compiled.cells, reference.cells)
+        assert torch.equal(compiled.covered_grid(), reference.covered_grid())
         assert torch.equal(compiled.covered_cells, reference.covered_cells)
-    assert int(compiled.map_cells().max()) == stacked
+    assert int(reference._map_cells().max()) == stacked  # every disc claimed the center cell
+
+
+def test_a_raster_moves_between_layouts_unchanged():
+    reference, moved = twin_rasters(3, 97, 0.07, (-0.3, 0.2, 1.1, 1.9))
+    gen = torch.Generator().manual_seed(5)
+    centers = torch.rand(3, 6, 2, generator=gen) * 1.4 + torch.tensor([-0.3, 0.2])
+    active = torch.rand(3, 6, generator=gen) < 0.8
+    reference.stamp(centers, active, 0.07)
+    moved.stamp(centers, active, 0.07)
+    for backend in ("torch", "numba", "torch"):
+        moved.set_backend(backend)
+        assert moved.backend == backend
+        assert torch.equal(moved.covered_grid(), reference.covered_grid())
+        assert torch.equal(moved.covered_cells, reference.covered_cells)
+        # Both layouts answer the next stamp alike.
+        assert torch.equal(
+            moved.seen_area(centers + 0.01, active, 0.05),
+            reference.seen_area(centers + 0.01, active, 0.05),
+        )
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, 1e30])
@@ -91,7 +109,7 @@ def test_a_stray_center_never_writes_outside_the_raster(bad):
         raster.stamp(centers, active, 0.04)  # far off the map: covers nothing there
         alone = CoverageRaster(2, 64, backend="numba")
         alone.stamp(centers, torch.tensor([[False, True], [False, True]]), 0.04)
-        assert torch.equal(raster.cells, alone.cells)
+        assert torch.equal(raster.covered_grid(), alone.covered_grid())
     else:
         with pytest.raises(ValueError, match="finite"):
             raster.stamp(centers, active, 0.04)
@@ -141,8 +159,10 @@ def test_compiled_physics_and_observation_equal_torch_up_to_rounding(config):
         env.backend = "torch"
         reference = env._observe()
         env.backend = "numba"
+        env.raster.set_backend("numba")
         torch.testing.assert_close(env._observe(), reference, rtol=0, atol=1e-6)
         env.backend = "torch"
+        env.raster.set_backend("torch")
     if config.contact_force > 0:
         assert contacts > 0  # the soft contact forces were exercised
 
@@ -166,12 +186,13 @@ def test_one_step_from_the_same_state_gives_the_same_outputs(config):
     assert torch.equal(twin.reset()["agents", "observation"], td["agents", "observation"])
     for _ in range(24):
         twin = copy.deepcopy(reference)
-        twin.backend = twin.raster.backend = "numba"
+        twin.backend = "numba"
+        twin.raster.set_backend("numba")
         td["agents", "action"] = torch.randint(
             0, config.n_actions, (8, reference.n_agents), generator=gen
         )
         out, out_twin = reference.step(td.clone())["next"], twin.step(td.clone())["next"]
-        assert torch.equal(twin.raster.cells, reference.raster.cells)
+        assert torch.equal(twin.raster.covered_grid(), reference.raster.covered_grid())
         for key in ("collisions", "obstacle_collisions", ("agents", "mask")):
             assert torch.equal(out_twin[key], out[key]), key
         for key in (
