@@ -243,7 +243,7 @@ def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scr
     cells (inside and not covered before this call) are gathered in a scratch bitmap and
     only then added to the raster, so that every disc sees the coverage from before the
     call, as the torch stamp does. A second bitmap marks the cells claimed twice or more;
-    only those are counted, cell by cell, for their 1/k shares.
+    only those are counted, cell by cell, from the list of claims, for their 1/k shares.
     """
     b, n = active.shape
     n_rows, row_words = grid.n_rows, grid.row_words
@@ -254,12 +254,16 @@ def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scr
         claimed = scratch[chunk, :words]  # this call's fresh cells of the environment
         again = scratch[chunk, words:]  # those claimed more than once
         touched = np.empty(n * n_rows * width, np.int64)
+        # Every (disc, word, fresh bits) of the environment, for the shares.
+        claim_disc = np.empty(n * n_rows * width, np.int64)
+        claim_word = np.empty(n * n_rows * width, np.int64)
+        claim_bits = np.empty(n * n_rows * width, np.uint64)
         last = (chunk + 1) * b // chunks - 1
         for e in range(chunk * b // chunks, last + 1):
             if e < last:
                 _prefetch_discs(bits[e + 1], centers[e + 1], active[e + 1], grid)
             env = bits[e]
-            n_touched = 0
+            n_touched = n_claims = 0
             shared = False
             for d in range(n):
                 new_cells[e, d] = 0.0
@@ -287,10 +291,20 @@ def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scr
                             n_touched += 1
                         claimed[i] = seen | new
                         fresh += _popcount(new)
+                        claim_disc[n_claims], claim_word[n_claims] = d, i
+                        claim_bits[n_claims] = new
+                        n_claims += 1
                 new_cells[e, d] = np.float64(fresh)
                 seen_cells[e, d] = np.float64(inside) - np.float64(fresh)
             if shared:
-                _share_claims(env, again, claims[chunk], centers[e], active[e], grid, new_cells[e])
+                _share_claims(
+                    claim_disc[:n_claims],
+                    claim_word[:n_claims],
+                    claim_bits[:n_claims],
+                    again,
+                    claims[chunk],
+                    new_cells[e],
+                )
             total = np.uint64(0)
             for t in range(n_touched):
                 i = touched[t]
@@ -302,34 +316,25 @@ def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scr
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _share_claims(env, again, claims, centers, active, grid, new_cells):
+def _share_claims(disc, word, fresh, again, claims, new_cells):
     """Takes from each disc [N] of one environment the surplus 1 - 1/k of every fresh cell
-    that k >= 2 discs claimed (the bits of ``again``); ``claims`` [cells] uint16 is zero
-    scratch, left zero."""
-    n_rows, row_words = grid.n_rows, grid.row_words
+    that k >= 2 discs claimed (the bits of ``again``), from the stamp's list of claims
+    (disc, word, fresh bits); ``claims`` [cells] uint16 is zero scratch, left zero."""
     for stage in range(3):  # count the claims, share them, clear the counts
-        for d in range(active.shape[0]):
-            x, y = np.float64(centers[d, 0]), np.float64(centers[d, 1])
-            first, column = _first_row(x, y, grid)
-            if not active[d] or first < 0:
-                continue
+        for c in range(disc.shape[0]):
+            i = word[c]
+            shared = fresh[c] & again[i]
             surplus = 0.0
-            for r in range(first, first + n_rows):
-                w0, w1, lo, hi = _disc_words(x, y, grid, r, column)
-                for w in range(w0, w1 + 1):
-                    i = r * row_words + w
-                    new = _bits(max(lo - 64 * w, 0), min(hi - 64 * w, 63)) & ~env[i] & again[i]
-                    while new != 0:
-                        cell = i * 64 + np.int64(_lowest_bit(new))
-                        new &= new - _ONE
-                        if stage == 0:
-                            claims[cell] += 1
-                        elif stage == 1:
-                            surplus += 1.0 - 1.0 / np.float64(claims[cell])
-                        else:
-                            claims[cell] = 0
-            if stage == 1:
-                new_cells[d] -= surplus
+            while shared != 0:
+                cell = i * 64 + np.int64(_lowest_bit(shared))
+                shared &= shared - _ONE
+                if stage == 0:
+                    claims[cell] += 1
+                elif stage == 1:
+                    surplus += 1.0 - 1.0 / np.float64(claims[cell])
+                else:
+                    claims[cell] = 0
+            new_cells[disc[c]] -= surplus
 
 
 @njit(inline="always", boundscheck=False, cache=True)
