@@ -434,11 +434,15 @@ class ExplorationEnv(EnvBase):
         b, tries, rad = self.num_envs, cfg.obstacle_spawn_tries, cfg.obstacle_radius
         cand = torch.rand(b, count, tries, 2, generator=self._generator, device=self.device)
         cand = rad + cand * (cfg.map_size - 2 * rad)
-        gap = cfg.body_radius + rad
-        to_agents = (cand[:, :, :, None] - self.pos[:, None, None]).norm(dim=-1)  # [B, c, t, N]
-        clear = ((to_agents >= gap) | ~self.active[:, None, None]).all(-1)
-        to_points = (cand[:, :, :, None] - self._arrival_points).norm(dim=-1)
-        clear &= (to_points >= gap).all(-1)
+        gap2 = (cfg.body_radius + rad) ** 2
+        # Squared distances, x and y apart: no [B, c, t, N, 2] temporary and no square root.
+        cx, cy = cand[..., 0, None], cand[..., 1, None]  # [B, c, t, 1]
+        px, py = self.pos[:, None, None, :, 0], self.pos[:, None, None, :, 1]  # [B, 1, 1, N]
+        to_agents = (cx - px).square_().add_((cy - py).square_())  # [B, c, t, N]
+        clear = ((to_agents >= gap2) | ~self.active[:, None, None]).all(-1)
+        points = self._arrival_points
+        to_points = (cx - points[:, 0]).square_().add_((cy - points[:, 1]).square_())
+        clear &= (to_points >= gap2).all(-1)
         found = clear.any(-1) & where[:, None]  # [B, c]
         pick = clear.float().argmax(-1)  # first clear candidate
         chosen = cand.gather(2, pick[..., None, None].expand(b, count, 1, 2)).squeeze(2)
