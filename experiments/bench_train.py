@@ -16,6 +16,12 @@ is timed on its own too: it is what the two critics do differently. The variants
 alternating rounds of 4 updates (one collected batch's worth) and the best round of each is
 kept, so that a machine whose speed drifts penalises both alike; the ratio is from this run.
 
+Collection is timed too, as the trainer runs it: TorchRL's ``Collector`` over the default
+training env (``EnvConfig``: 12 environments, the compiled step on a CPU) with the learner's
+sampling actor, batches of ``CollectorConfig.frames_per_batch`` frames (one 60-step episode
+of every environment), the best of ``--rounds`` batches after one untimed batch. A frame is
+one environment advanced one step; agent-steps count the active slots.
+
 ``--threads 1 2`` runs the whole table once per torch thread count (default: torch's own,
 one per core). On a machine shared with other jobs, several threads wait for each other at
 every op, so a multi-thread row partly measures the neighbours; the 1-thread row does not.
@@ -31,11 +37,12 @@ import time
 import torch
 from machine import cpu_model, version
 from tensordict import TensorDict
+from torchrl.collectors import Collector
 from torchrl.objectives import SoftUpdate
 
 from mamecs.allocator import tune_malloc
-from mamecs.builders import build_critic
-from mamecs.configs import AlgorithmConfig, CriticConfig
+from mamecs.builders import build_critic, build_learner, build_training_env
+from mamecs.configs import AlgorithmConfig, CollectorConfig, CriticConfig, EnvConfig, TrainConfig
 from mamecs.envs import ExplorationConfig
 from mamecs.losses import MAMECSLoss
 from mamecs.modules import LoopedAttentionCritic, make_policy_network
@@ -178,6 +185,38 @@ def bench(n_agents: int, batch_size: int, updates: int, rounds: int, device) -> 
         )
 
 
+def bench_collection(n_agents: int, rounds: int, device) -> None:
+    """Frames/s of the trainer's collector on the default env at ``n_agents`` agents."""
+    cfg = TrainConfig(env=EnvConfig(preset=f"explore{n_agents}"))
+    env = build_training_env(cfg.env, seed=0, device=device)
+    learner = build_learner(env, cfg.policy, cfg.critic, cfg.algorithm, device=device)
+    frames_per_batch = CollectorConfig().frames_per_batch
+    collector = Collector(
+        env,
+        learner.actor,
+        frames_per_batch=frames_per_batch,
+        total_frames=frames_per_batch * (rounds + 1),
+        device=device,
+        auto_register_policy_transforms=False,
+    )
+    best, agent_steps = math.inf, 0
+    batches = iter(collector)
+    next(batches)  # compiles the kernels, warms the allocator
+    for _ in range(rounds):
+        sync(device)
+        start = time.perf_counter()
+        batch = next(batches)
+        sync(device)
+        seconds = time.perf_counter() - start
+        if seconds < best:
+            best, agent_steps = seconds, int(batch["agents", "mask"].sum())
+    collector.shutdown()
+    print(
+        f"| {n_agents} | {torch.get_num_threads()} | {env.num_envs} | {frames_per_batch} | "
+        f"{frames_per_batch / best:,.0f} | {agent_steps / best:,.0f} | {1e3 * best:.1f} |"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="batch 64, 2 rounds of 2 updates")
@@ -215,6 +254,13 @@ def main() -> None:
         torch.set_num_threads(threads)
         for n_agents in args.agents:
             bench(n_agents, batch, updates, rounds, device)
+    print(f"\n## Collection (the trainer's Collector), best of {rounds} batches")
+    print("| agents | threads | num_envs | frames/batch | frames/s | agent-steps/s | ms/batch |")
+    print("|---|---|---|---|---|---|---|")
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for n_agents in args.agents:
+            bench_collection(n_agents, rounds, device)
 
 
 if __name__ == "__main__":
