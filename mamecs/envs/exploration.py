@@ -461,9 +461,15 @@ class ExplorationEnv(EnvBase):
 
     def _record_path(self, departed: torch.Tensor | None = None) -> None:
         """Logs this step's discs: the active agents', and those that just left [B, N]."""
+        present = self.active if departed is None else self.active | departed
+        steps = self._host_steps
+        if (steps == steps[0]).all():  # envs in step, as a rule: a slice instead of a scatter
+            t = min(int(steps[0]), self.config.max_steps)
+            self.path[:, t] = self.pos
+            self.path_active[:, t] = present
+            return
         t = self.step_count.clamp(max=self.config.max_steps)
         index = t[:, None, None].expand(-1, 1, self.n_agents)
-        present = self.active if departed is None else self.active | departed
         self.path.scatter_(1, index[..., None].expand(-1, 1, self.n_agents, 2), self.pos[:, None])
         self.path_active.scatter_(1, index, present[:, None])
 

@@ -201,6 +201,28 @@ def test_partial_reset_leaves_the_other_environments_untouched(backend):
     assert torch.equal(fresh["agents", "observation"][[0, 2]], out["agents", "observation"][[0, 2]])
 
 
+def test_the_path_logs_every_disc_in_step_and_after_a_partial_reset():
+    env = ExplorationEnv(ExplorationConfig.explore16(**FAST), num_envs=3, seed=4)
+    gen = torch.Generator().manual_seed(4)
+
+    def logged_now():
+        t = env.step_count.clamp(max=env.config.max_steps)
+        rows = torch.arange(env.num_envs)
+        assert torch.equal(env.path[rows, t], env.pos)
+        assert torch.equal(env.path_active[rows, t] & env.active, env.active)
+
+    td = play(env, lambda e: random_actions(e, gen), 5)  # in step: the sliced log
+    logged_now()
+    td.set("_reset", torch.tensor([[False], [True], [False]]))
+    td = env.reset(td)
+    logged_now()
+    for _ in range(3):  # out of step: the scattered log
+        td.set(("agents", "action"), random_actions(env, gen))
+        td = env.step(td)["next"]
+        logged_now()
+    assert env.step_count.tolist() == [8, 3, 8]
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_collision_rules(backend):
     config = ExplorationConfig.explore4(contact_force=0.0, **FAST)
