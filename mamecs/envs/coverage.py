@@ -436,8 +436,11 @@ class CoverageRaster:
         return surplus.index_copy_(0, which, per_disc).view(b, n)
 
     def _check_discs(self, centers: torch.Tensor, active: torch.Tensor, radius: float) -> None:
-        if centers.dim() != 3 or centers.shape[-1] != 2:
-            raise ValueError(f"centers must have shape [B, N, 2], got {tuple(centers.shape)}")
+        if centers.dim() != 3 or centers.shape[-1] != 2 or centers.shape[0] != self.num_envs:
+            raise ValueError(
+                f"centers must have shape [{self.num_envs}, N, 2] (one row per environment), "
+                f"got {tuple(centers.shape)}"
+            )
         if active.shape != centers.shape[:2]:
             raise ValueError(
                 f"active must have shape {tuple(centers.shape[:2])}, got {tuple(active.shape)}"

@@ -186,6 +186,8 @@ def test_bad_input():
         raster.stamp(torch.zeros(1, 1, 2), active, 0.06)
     with pytest.raises(ValueError, match="centers"):
         raster.stamp(torch.zeros(1, 2), active, 0.04)
+    with pytest.raises(ValueError, match=r"centers must have shape \[1, N, 2\]"):
+        raster.stamp(torch.zeros(2, 1, 2), torch.ones(2, 1, dtype=torch.bool), 0.04)
 
 
 def test_raster_area_of_one_disc_converges_with_resolution():
