@@ -149,8 +149,9 @@ class CoverageRaster:
         if self.backend == "numba":
             words = rows * self.row_words
             self.cells = None
-            self.bits = zeros_on_huge_pages(b * words * 8, self.device).view(torch.int64)
-            self.bits = self.bits.view(b, words)
+            self.bits = (
+                zeros_on_huge_pages(b * words * 8, self.device).view(torch.int64).view(b, words)
+            )
         else:
             row = self._words_per_env * _WORD
             self.bits = None

@@ -253,8 +253,8 @@ def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scr
         words = bits.shape[1]
         claimed = scratch[chunk, :words]  # this call's fresh cells of the environment
         again = scratch[chunk, words:]  # those claimed more than once
-        touched = np.empty(n * n_rows * width, np.int64)
-        # Every (disc, word, fresh bits) of the environment, for the shares.
+        # Every (disc, word, fresh bits) of the environment: for the shares, and the words
+        # to add into the raster.
         claim_disc = np.empty(n * n_rows * width, np.int64)
         claim_word = np.empty(n * n_rows * width, np.int64)
         claim_bits = np.empty(n * n_rows * width, np.uint64)
@@ -263,7 +263,7 @@ def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scr
             if e < last:
                 _prefetch_discs(bits[e + 1], centers[e + 1], active[e + 1], grid)
             env = bits[e]
-            n_touched = n_claims = 0
+            n_claims = 0
             shared = False
             for d in range(n):
                 new_cells[e, d] = 0.0
@@ -286,9 +286,6 @@ def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scr
                         if new & seen:
                             again[i] |= new & seen
                             shared = True
-                        if seen == 0:
-                            touched[n_touched] = i
-                            n_touched += 1
                         claimed[i] = seen | new
                         fresh += _popcount(new)
                         claim_disc[n_claims], claim_word[n_claims] = d, i
@@ -306,10 +303,11 @@ def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scr
                     new_cells[e],
                 )
             total = np.uint64(0)
-            for t in range(n_touched):
-                i = touched[t]
-                total += _popcount(claimed[i])
-                env[i] |= claimed[i]
+            for c in range(n_claims):
+                i = claim_word[c]
+                fresh = claimed[i]  # 0 once this word is added, for its later claims
+                total += _popcount(fresh)
+                env[i] |= fresh
                 claimed[i] = 0
                 again[i] = 0
             covered[e] += np.int64(total)
