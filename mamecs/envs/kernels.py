@@ -38,6 +38,7 @@ _ALL = np.uint64(0xFFFFFFFFFFFFFFFF)
 _ONE = np.uint64(1)
 WORD_BITS = 64  # cells per word of the compiled raster
 STAMP_CHUNKS = 64  # the stamp's environments are split in this many chunks, at most
+OBSERVE_CHUNKS = 64  # and the observation's, each chunk with its own scratch
 BACKENDS = ("auto", "torch", "numba")
 
 
@@ -516,46 +517,25 @@ def advance_bodies(
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _nearest(rx, ry, valid, k, visual_range, order, dists):
-    """Fills ``order[:k]`` with the indices of the k nearest valid entities within visual
-    range, nearest first (as ``ExplorationEnv._nearest``'s topk), -1 past the last; returns
-    how many there are. ``rx``, ``ry`` [M] are offsets from the observer, ``dists`` scratch."""
-    kept = 0
-    for j in range(rx.shape[0]):
-        if not valid[j] or k == 0:
-            continue
-        d = np.float32(math.sqrt(np.float64(rx[j]) * rx[j] + np.float64(ry[j]) * ry[j]))
-        if not d <= visual_range or (kept == k and d >= dists[k - 1]):
-            continue
-        at = kept if kept < k else k - 1  # a full list drops its farthest
-        kept = min(kept + 1, k)
-        while at > 0 and dists[at - 1] > d:
-            dists[at], order[at] = dists[at - 1], order[at - 1]
-            at -= 1
-        dists[at], order[at] = d, j
-    for slot in range(kept, k):
-        order[slot] = -1
-    return kept
+def _distance(dx, dy):
+    """float32 of the exact length of (dx, dy), as the torch code's rounding in float32."""
+    return np.float32(math.sqrt(np.float64(dx) * dx + np.float64(dy) * dy))
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _nearest_block(row, at, order, k, rx, ry, visual_range, vel, i, max_speed):
-    """Writes ``ExplorationEnv._nearest``'s block from ``row[at]`` on: per slot the offset
-    / visual range, the velocity relative to agent i / max speed when ``vel`` [M, 2] is
-    given, and a seen flag; zeros past the last entity. Returns the index after it."""
-    width = 3 if vel is None else 5
-    for slot in range(k):
-        j = order[slot]
-        if j < 0:
-            row[at : at + width] = 0.0
-        else:
-            row[at], row[at + 1] = rx[j] / visual_range, ry[j] / visual_range
-            if vel is not None:
-                row[at + 2] = (vel[j, 0] - vel[i, 0]) / max_speed
-                row[at + 3] = (vel[j, 1] - vel[i, 1]) / max_speed
-            row[at + width - 1] = 1.0
-        at += width
-    return at
+def _keep_nearest(d, j, kept, k, order, dists):
+    """Offers entity j at distance d to the list ``order`` / ``dists`` of the ``kept`` <= k
+    nearest so far, nearest first; returns the new length. Offered in slot order, equal
+    distances stay in slot order (as ``ExplorationEnv._nearest``'s stable sort)."""
+    if kept == k and d >= dists[k - 1]:
+        return kept
+    at = kept if kept < k else k - 1  # a full list drops its farthest
+    kept = min(kept + 1, k)
+    while at > 0 and dists[at - 1] > d:
+        dists[at], order[at] = dists[at - 1], order[at - 1]
+        at -= 1
+    dists[at], order[at] = d, j
+    return kept
 
 
 @njit(parallel=True, boundscheck=False, cache=True)
@@ -587,63 +567,100 @@ def observe(
     out,
 ):
     """``ExplorationEnv._observe`` into ``out`` [B, N, D] float32: own state, trail, the k
-    nearest agents and obstacles in range, the known-map patch; zeros for empty slots."""
+    nearest agents and obstacles in range, the known-map patch; zeros for empty slots.
+
+    Per environment, its active agents and obstacles are listed once and the distance of
+    each pair of active agents is computed once, for both of its agents. The scratch lives
+    per chunk of environments (``OBSERVE_CHUNKS``), not per environment.
+    """
     b, n = active.shape
     f32 = np.float32
     x0, y0, fcw, fch = f32(xmin), f32(ymin), f32(cw), f32(ch)
     n_obstacles, length, p = obstacles.shape[1], trail.shape[2], offsets.shape[0]
     patch_cells = p * p
-    others = max(n, n_obstacles)
-    for e in prange(b):
-        rx, ry = np.empty(others, np.float32), np.empty(others, np.float32)
-        valid = np.empty(others, np.bool_)
+    chunks = min(b, OBSERVE_CHUNKS)
+    for chunk in prange(chunks):
+        members = np.empty(n, np.int64)  # the environment's active agents, in slot order
+        pair = np.empty((n, n), np.float32)  # their distances, indexed by rank in members
+        present = np.empty(n_obstacles, np.int64)  # its active obstacles, in slot order
         order = np.empty(max(k_agents, k_obstacles, 1), np.int64)
         dists = np.empty(max(k_agents, k_obstacles, 1), np.float32)
         cols = np.empty(p, np.int64)
         patch = np.empty(patch_cells, np.uint8)
-        if e + 1 < b:  # the next environment of this thread's share, as a rule
-            for i in range(n):
-                if active[e + 1, i]:
-                    _prefetch_patch(
-                        bits[e + 1], pos[e + 1, i, 1], offsets, y0, fch, g, pad, row_words
-                    )
-        for i in range(n):
-            row = out[e, i]
-            if not active[e, i]:
-                row[:] = 0.0
-                continue
-            px, py = pos[e, i, 0], pos[e, i, 1]
-            row[0], row[1] = px / scale, py / scale
-            row[2], row[3] = vel[e, i, 0] / max_speed, vel[e, i, 1] / max_speed
-            row[4] = f32(lifetime - age[e, i]) / f32(lifetime)
-            row[5] = f32(max_steps - step_count[e]) / f32(max_steps)
-            at = 6
-            for t in range(length):
-                row[at] = (trail[e, i, t, 0] - px) / scale
-                row[at + 1] = (trail[e, i, t, 1] - py) / scale
-                at += 2
+        last = (chunk + 1) * b // chunks - 1
+        for e in range(chunk * b // chunks, last + 1):
+            if e < last:
+                for i in range(n):
+                    if active[e + 1, i]:
+                        _prefetch_patch(
+                            bits[e + 1], pos[e + 1, i, 1], offsets, y0, fch, g, pad, row_words
+                        )
+            m = 0
             for j in range(n):
-                rx[j], ry[j] = pos[e, j, 0] - px, pos[e, j, 1] - py
-                valid[j] = active[e, j] and j != i
-            _nearest(rx[:n], ry[:n], valid[:n], k_agents, visual_range, order, dists)
-            at = _nearest_block(
-                row, at, order, k_agents, rx, ry, visual_range, vel[e], i, max_speed
-            )
+                if active[e, j]:
+                    members[m] = j
+                    m += 1
+            for a in range(m):
+                i = members[a]
+                for c in range(a + 1, m):
+                    j = members[c]
+                    # The offset j - i negated is i - j exactly: one distance serves both.
+                    d = _distance(pos[e, j, 0] - pos[e, i, 0], pos[e, j, 1] - pos[e, i, 1])
+                    pair[a, c], pair[c, a] = d, d
+            n_present = 0
             for j in range(n_obstacles):
-                rx[j], ry[j] = obstacles[e, j, 0] - px, obstacles[e, j, 1] - py
-                valid[j] = obstacle_active[e, j]
-            _nearest(
-                rx[:n_obstacles],
-                ry[:n_obstacles],
-                valid[:n_obstacles],
-                k_obstacles,
-                visual_range,
-                order,
-                dists,
-            )
-            at = _nearest_block(
-                row, at, order, k_obstacles, rx, ry, visual_range, None, i, max_speed
-            )
-            _patch(bits[e], px, py, offsets, x0, y0, fcw, fch, g, pad, row_words, cols, patch, 0)
-            for c in range(patch_cells):
-                row[at + c] = patch[c]
+                if obstacle_active[e, j]:
+                    present[n_present] = j
+                    n_present += 1
+            rank = -1
+            for i in range(n):
+                row = out[e, i]
+                if not active[e, i]:
+                    row[:] = 0.0
+                    continue
+                rank += 1
+                px, py = pos[e, i, 0], pos[e, i, 1]
+                row[0], row[1] = px / scale, py / scale
+                row[2], row[3] = vel[e, i, 0] / max_speed, vel[e, i, 1] / max_speed
+                row[4] = f32(lifetime - age[e, i]) / f32(lifetime)
+                row[5] = f32(max_steps - step_count[e]) / f32(max_steps)
+                at = 6
+                for t in range(length):
+                    row[at] = (trail[e, i, t, 0] - px) / scale
+                    row[at + 1] = (trail[e, i, t, 1] - py) / scale
+                    at += 2
+                kept = 0
+                for c in range(m if k_agents > 0 else 0):
+                    d = pair[rank, c]
+                    if c != rank and d <= visual_range:
+                        kept = _keep_nearest(d, members[c], kept, k_agents, order, dists)
+                for slot in range(k_agents):
+                    if slot < kept:
+                        j = order[slot]
+                        row[at] = (pos[e, j, 0] - px) / visual_range
+                        row[at + 1] = (pos[e, j, 1] - py) / visual_range
+                        row[at + 2] = (vel[e, j, 0] - vel[e, i, 0]) / max_speed
+                        row[at + 3] = (vel[e, j, 1] - vel[e, i, 1]) / max_speed
+                        row[at + 4] = 1.0
+                    else:
+                        row[at : at + 5] = 0.0
+                    at += 5
+                kept = 0
+                for c in range(n_present if k_obstacles > 0 else 0):
+                    j = present[c]
+                    d = _distance(obstacles[e, j, 0] - px, obstacles[e, j, 1] - py)
+                    if d <= visual_range:
+                        kept = _keep_nearest(d, j, kept, k_obstacles, order, dists)
+                for slot in range(k_obstacles):
+                    if slot < kept:
+                        j = order[slot]
+                        row[at] = (obstacles[e, j, 0] - px) / visual_range
+                        row[at + 1] = (obstacles[e, j, 1] - py) / visual_range
+                        row[at + 2] = 1.0
+                    else:
+                        row[at : at + 3] = 0.0
+                    at += 3
+                env = bits[e]
+                _patch(env, px, py, offsets, x0, y0, fcw, fch, g, pad, row_words, cols, patch, 0)
+                for c in range(patch_cells):
+                    row[at + c] = patch[c]
