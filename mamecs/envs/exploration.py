@@ -79,6 +79,11 @@ class ExplorationEnv(EnvBase):
     def _make_constants(self) -> None:
         cfg, dev = self.config, self.device
         self._directions = torch.tensor(DISCRETE_DIRECTIONS, device=dev)
+        # The compiled physics' inputs for whichever action type is not in use.
+        self._moves = self._directions * cfg.force_scale  # as _action_force rounds it
+        self._no_moves = torch.zeros(0, 2, device=dev)
+        self._no_actions = torch.zeros(1, 1, dtype=torch.int64, device=dev)
+        self._no_force = torch.zeros(1, 1, 2, device=dev)
         self._arrival_points = torch.tensor(cfg.arrival_points(), device=dev)  # [4, 2]
         self._patch_offsets = torch.linspace(
             -cfg.patch_extent, cfg.patch_extent, cfg.patch_size, device=dev
@@ -218,13 +223,13 @@ class ExplorationEnv(EnvBase):
         if cfg.validate_actions:
             self._check_action(action)
         active, previous = self.active, self.pos
-        force = self._action_force(action) * active[..., None]
-        if self.backend == "numba":
-            wall_hit, agent_hits, obstacle_hits = self._move_compiled(force)
+        if self.backend == "numba":  # it moves the trail up too
+            wall_hit, agent_hits, obstacle_hits = self._move_compiled(action)
         else:
-            force = force + self._contact_force()
+            force = self._action_force(action) * active[..., None] + self._contact_force()
             wall_hit = self._integrate(force)
             agent_hits, obstacle_hits = self._collisions()
+            self.trail = torch.cat([self.trail[:, :, 1:], previous[:, :, None]], 2)
         hits = agent_hits + obstacle_hits + wall_hit  # per agent, [B, N]
 
         new_area, seen_area = self.raster.stamp(self.pos, active, cfg.exploration_radius)
@@ -243,7 +248,6 @@ class ExplorationEnv(EnvBase):
         self.obstacle_collisions += obstacle_hits.sum(1)
         team_gain = new_area.sum(1)
 
-        self.trail = torch.cat([self.trail[:, :, 1:], previous[:, :, None]], 2)
         self.age += active.long()
         self.step_count += 1
         self._host_steps += 1
@@ -343,17 +347,26 @@ class ExplorationEnv(EnvBase):
         obstacle_hits = ((dist < cfg.body_radius + cfg.obstacle_radius) & near).sum(-1).float()
         return agent_hits, obstacle_hits
 
-    def _move_compiled(self, action_force: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """``_contact_force``, ``_integrate`` and ``_collisions`` in one compiled pass; returns
-        (wall_hit, agent_hits, obstacle_hits), [B, N] each."""
+    def _move_compiled(self, action: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``_action_force``, ``_contact_force``, ``_integrate``, ``_collisions`` and the trail's
+        move in one compiled pass; returns (wall_hit, agent_hits, obstacle_hits), [B, N] each.
+        """
         cfg, f32 = self.config, np.float32
         self.pos, self.vel = self.pos.clone(), self.vel.clone()
         hits = torch.empty(3, self.num_envs, self.n_agents)
+        if cfg.action_type == "discrete":  # the kernel looks the moves up
+            actions, moves, force = action.to(torch.int64), self._moves, self._no_force
+        else:
+            actions, moves = self._no_actions, self._no_moves
+            force = self._action_force(action).detach()
         kernels.advance_bodies(
             self.pos.numpy(),
             self.vel.numpy(),
+            self.trail.numpy(),
             self.active.numpy(),
-            action_force.detach().contiguous().numpy(),
+            actions.contiguous().numpy(),
+            moves.numpy(),
+            force.contiguous().numpy(),
             self.obstacles.numpy(),
             self.obstacle_active.numpy(),
             f32(cfg.contact_force),

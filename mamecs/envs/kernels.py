@@ -446,7 +446,10 @@ def _touching(x, y, bodies, present, skip, gap):
 def advance_bodies(
     pos,
     vel,
+    trail,
     active,
+    actions,
+    moves,
     action_force,
     obstacles,
     obstacle_active,
@@ -467,7 +470,12 @@ def advance_bodies(
     """``ExplorationEnv``'s physics in place on ``pos``, ``vel`` [B, N, 2] float32: contact
     forces (when ``strength`` > 0), integration with the speed cap and walls, then the
     collision counts [B, N] at the new positions (as ``_contact_force``, ``_integrate`` and
-    ``_collisions``). ``action_force`` [B, N, 2] is the actions' force, already masked.
+    ``_collisions``). ``trail`` [B, N, k, 2] moves up one place and takes each slot's
+    position from before the move, as ``ExplorationEnv._advance``'s concatenation does.
+
+    The actions' force: discrete ``actions`` [B, N] index the rows of ``moves`` [K, 2] (the
+    directions times the force scale; an index out of range is clamped, as in
+    ``_action_force``), or with ``moves`` empty, ``action_force`` [B, N, 2] holds it.
 
     Every constant is a float32, rounded from the float64 value that torch would round: the
     bodies touch at ``agent_gap`` / ``obstacle_gap``, ``keep`` is 1 - damping, and the walls
@@ -475,7 +483,12 @@ def advance_bodies(
     """
     b, n = active.shape
     f32 = np.float32
+    length, n_moves = trail.shape[2], moves.shape[0]
     for e in prange(b):
+        for i in range(n):
+            for t in range(length - 1):
+                trail[e, i, t, 0], trail[e, i, t, 1] = trail[e, i, t + 1, 0], trail[e, i, t + 1, 1]
+            trail[e, i, length - 1, 0], trail[e, i, length - 1, 1] = pos[e, i, 0], pos[e, i, 1]
         fx = np.zeros(n, np.float32)
         fy = np.zeros(n, np.float32)
         if strength > 0:
@@ -493,8 +506,13 @@ def advance_bodies(
                 vel[e, i, 0] = 0.0
                 vel[e, i, 1] = 0.0
                 continue
-            vx = vel[e, i, 0] * keep + (action_force[e, i, 0] + fx[i]) / mass * dt
-            vy = vel[e, i, 1] * keep + (action_force[e, i, 1] + fy[i]) / mass * dt
+            if n_moves > 0:
+                move = min(max(actions[e, i], 0), n_moves - 1)
+                ax, ay = moves[move, 0], moves[move, 1]
+            else:
+                ax, ay = action_force[e, i, 0], action_force[e, i, 1]
+            vx = vel[e, i, 0] * keep + (ax + fx[i]) / mass * dt
+            vy = vel[e, i, 1] * keep + (ay + fy[i]) / mass * dt
             speed = f32(math.sqrt(np.float64(vx) * vx + np.float64(vy) * vy))
             cap = max_speed / max(speed, max_speed)
             vx, vy = vx * cap, vy * cap

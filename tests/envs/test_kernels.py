@@ -146,8 +146,10 @@ def test_compiled_physics_and_observation_equal_torch_up_to_rounding(config):
     for env, action in rollout_states(config):
         force = env._action_force(action) * env.active[..., None]
         saved = env.pos, env.vel
+        trail_ref = torch.cat([env.trail[:, :, 1:], env.pos[:, :, None]], 2)
         contacts += int((env._contact_force().abs() > 1e-3).sum())
-        wall, agents, obstacles = env._move_compiled(force)
+        wall, agents, obstacles = env._move_compiled(action)
+        assert torch.equal(env.trail, trail_ref)
         pos, vel = env.pos, env.vel
         env.pos, env.vel = saved
         wall_ref = env._integrate(force + env._contact_force())
