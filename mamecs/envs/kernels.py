@@ -39,6 +39,9 @@ _ONE = np.uint64(1)
 WORD_BITS = 64  # cells per word of the compiled raster
 STAMP_CHUNKS = 64  # the stamp's environments are split in this many chunks, at most
 OBSERVE_CHUNKS = 64  # and the observation's, each chunk with its own scratch
+# A squared distance this much (relatively) beyond a threshold's square is beyond it after
+# the square root and float32 rounding too (their relative error is below 1e-7).
+_SLACK = 1.0001
 BACKENDS = ("auto", "torch", "numba")
 
 
@@ -401,11 +404,16 @@ def known_around(bits, centers, offsets, xmin, ymin, cw, ch, g, pad, row_words, 
 def _push(dx, dy, dist_min, strength, margin):
     """MPE's soft contact force on a body at offset (dx, dy) from another, as in
     ``ExplorationEnv._contact_force``: strength * margin * softplus(-(d - d_min) / margin) / d."""
-    dist = max(np.float32(math.sqrt(np.float64(dx) * dx + np.float64(dy) * dy)), np.float32(1e-9))
-    z = -(dist - dist_min) / margin
     # torch's softplus, log1p(exp(z)) below its threshold 20. Far apart (z < -104) exp(z) is
     # below float32's smallest number, so the force is 0 without calling exp; below -15,
-    # log1p(y) = y within float32 rounding.
+    # log1p(y) = y within float32 rounding. Most pairs are far: a squared distance beyond
+    # that reach (with a slack far above float32 rounding) answers 0 before the square root.
+    d2 = np.float64(dx) * dx + np.float64(dy) * dy
+    reach = np.float64(dist_min) + 104.0 * np.float64(margin)
+    if d2 > reach * reach * _SLACK:
+        return np.float32(0.0), np.float32(0.0)
+    dist = max(np.float32(math.sqrt(d2)), np.float32(1e-9))
+    z = -(dist - dist_min) / margin
     if z < np.float32(-104.0):
         return np.float32(0.0), np.float32(0.0)
     if z > np.float32(20.0):
@@ -438,7 +446,9 @@ def _touching(x, y, bodies, present, skip, gap):
     for j in range(bodies.shape[0]):
         if present[j] and j != skip:
             dx, dy = x - bodies[j, 0], y - bodies[j, 1]
-            count += np.float32(math.sqrt(np.float64(dx) * dx + np.float64(dy) * dy)) < gap
+            d2 = np.float64(dx) * dx + np.float64(dy) * dy
+            if d2 <= np.float64(gap) * gap * _SLACK:  # else surely apart: no square root
+                count += np.float32(math.sqrt(d2)) < gap
     return np.float32(count)
 
 
