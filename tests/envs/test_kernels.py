@@ -169,6 +169,31 @@ def test_compiled_physics_and_observation_equal_torch_up_to_rounding(config):
         assert contacts > 0  # the soft contact forces were exercised
 
 
+def test_collision_counts_at_the_touching_distance_equal_torch():
+    """The compiled counts skip the square root for pairs clearly apart; within a few float32
+    steps of the touching distance they must still answer as ``_collisions`` does."""
+    config = ExplorationConfig.explore4(contact_force=0.0)
+    steps = torch.tensor([-4e-7, -2e-7, -1e-7, 0.0, 1e-7, 2e-7, 4e-7, 5e-5, 1e-4, 3e-4])
+    env = ExplorationEnv(config, num_envs=len(steps), seed=0)
+    env.reset()
+    direction = torch.tensor([0.6, 0.8])
+    agent_gap, obstacle_gap = 2 * config.body_radius, config.body_radius + config.obstacle_radius
+    pos = torch.tensor([[0.3, 0.3], [0.0, 0.0], [0.7, 0.3], [0.3, 0.8]]).repeat(len(steps), 1, 1)
+    pos[:, 1] = pos[:, 0] + (agent_gap * (1 + steps))[:, None] * direction
+    env.pos, env.vel = pos.clone(), torch.zeros_like(pos)
+    env.active[:] = True
+    env.obstacle_active[:] = False
+    env.obstacle_active[:, 0] = True
+    env.obstacles[:, 0] = pos[:, 2] + (obstacle_gap * (1 - steps))[:, None] * direction
+    stay = torch.zeros(len(steps), env.n_agents, dtype=torch.int64)
+    _, agent_hits, obstacle_hits = env._move_compiled(stay)
+    assert torch.equal(env.pos, pos)  # nobody moved: the counts are at the set distances
+    agent_ref, obstacle_ref = env._collisions()
+    assert torch.equal(agent_hits, agent_ref) and torch.equal(obstacle_hits, obstacle_ref)
+    assert 0 < int(agent_ref[:, 0].sum()) < len(steps)  # both answers occur
+    assert 0 < int(obstacle_ref[:, 2].sum()) < len(steps)
+
+
 TWINS = {
     "explore16": ExplorationConfig.explore16(raster_resolution=128),
     "ties": ExplorationConfig.explore4(visual_range=2.0, observed_agents=6, observed_obstacles=9),
