@@ -32,11 +32,20 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-@pytest.fixture
-def recorder():
-    """``experiments/record_episode.py`` as a module (experiments/ is not a package)."""
-    path = Path(__file__).resolve().parents[1] / "experiments" / "record_episode.py"
-    spec = importlib.util.spec_from_file_location("record_episode", path)
+def load_experiment(name: str):
+    """``experiments/<name>.py`` as a module (experiments/ is not a package)."""
+    path = Path(__file__).resolve().parents[1] / "experiments" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+@pytest.fixture
+def recorder():
+    return load_experiment("record_episode")
+
+
+@pytest.fixture
+def sweep():
+    return load_experiment("sweep_ceiling")
