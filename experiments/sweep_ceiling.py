@@ -31,6 +31,8 @@ from mamecs.envs.exploration import ExplorationEnv
 
 def lane_waypoints(config: ExplorationConfig, lane_scale: float) -> torch.Tensor:
     """A quadrant's boustrophedon [P, 2], in the frame of its corner (axes pointing inward)."""
+    if not lane_scale > 0:
+        raise ValueError(f"lane_scale must be > 0, got {lane_scale!r}")
     r, half = config.exploration_radius, config.map_size / 2
     spacing = 2 * r * lane_scale
     points, y, lane = [], r, 0
@@ -46,6 +48,8 @@ def sweep_episode(
     config: ExplorationConfig, num_envs: int, lane_scale: float, reach: float, seed: int
 ) -> dict[str, torch.Tensor]:
     """One episode of the sweep in ``num_envs`` envs; the end-of-episode metrics [B]."""
+    if not reach > 0:
+        raise ValueError(f"reach must be > 0, got {reach!r}")
     env = ExplorationEnv(config, num_envs=num_envs, seed=seed)
     td = env.reset()
     corner = env.pos > config.map_size / 2  # [B, N, 2]: which corner each agent entered at

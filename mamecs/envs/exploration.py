@@ -222,10 +222,11 @@ class ExplorationEnv(EnvBase):
         cfg = self.config
         if cfg.validate_actions:
             self._check_action(action)
-        active, previous = self.active, self.pos
+        active = self.active
         if self.backend == "numba":  # it moves the trail up too
             wall_hit, agent_hits, obstacle_hits = self._move_compiled(action)
         else:
+            previous = self.pos
             force = self._action_force(action) * active[..., None] + self._contact_force()
             wall_hit = self._integrate(force)
             agent_hits, obstacle_hits = self._collisions()
@@ -352,13 +353,17 @@ class ExplorationEnv(EnvBase):
         move in one compiled pass; returns (wall_hit, agent_hits, obstacle_hits), [B, N] each.
         """
         cfg, f32 = self.config, np.float32
-        self.pos, self.vel = self.pos.clone(), self.vel.clone()
-        hits = torch.empty(3, self.num_envs, self.n_agents)
+        b, n = self.num_envs, self.n_agents
+        # New tensors, not writes into the old ones, as the torch step makes them.
+        self.pos, self.vel, self.trail = self.pos.clone(), self.vel.clone(), self.trail.clone()
+        hits = torch.empty(3, b, n)
+        # Broadcast as the torch step would, so that the kernel (which does not check its
+        # bounds) reads [B, N] entries; a shape that does not broadcast raises here.
         if cfg.action_type == "discrete":  # the kernel looks the moves up
-            actions, moves, force = action.to(torch.int64), self._moves, self._no_force
+            actions, moves, force = action.to(torch.int64).expand(b, n), self._moves, self._no_force
         else:
             actions, moves = self._no_actions, self._no_moves
-            force = self._action_force(action).detach()
+            force = self._action_force(action).detach().expand(b, n, 2)
         kernels.advance_bodies(
             self.pos.numpy(),
             self.vel.numpy(),

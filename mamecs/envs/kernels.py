@@ -1,4 +1,4 @@
-"""Compiled CPU kernels of the simulator's hot path (numba), one loop per environment.
+"""Compiled CPU kernels of the simulator's hot path (numba), loops over environments.
 
 On a CPU, a step written as whole-tensor torch ops makes a temporary of every intermediate
 (each several MB at 1024 environments) and spends its time moving them through memory. These
@@ -10,7 +10,8 @@ code that stays the reference, and the code used on other devices;
 * ``stamp_discs`` <-> ``CoverageRaster.stamp``: the same covered cells, counts and seen
   areas, and new areas equal up to the order of a float64 sum;
 * ``known_around`` <-> ``CoverageRaster.known_around``: equal;
-* ``advance_bodies`` <-> ``ExplorationEnv._contact_force``, ``_integrate``, ``_collisions``;
+* ``advance_bodies`` <-> ``ExplorationEnv._action_force``, ``_contact_force``, ``_integrate``,
+  ``_collisions`` and ``_advance``'s move of the trail;
 * ``observe`` <-> ``ExplorationEnv._observe``.
 
 The compiled raster keeps one bit per cell (``CoverageRaster``'s compiled layout), the torch

@@ -145,13 +145,13 @@ def test_compiled_physics_and_observation_equal_torch_up_to_rounding(config):
     contacts = 0
     for env, action in rollout_states(config):
         force = env._action_force(action) * env.active[..., None]
-        saved = env.pos, env.vel
+        saved = env.pos, env.vel, env.trail
         trail_ref = torch.cat([env.trail[:, :, 1:], env.pos[:, :, None]], 2)
         contacts += int((env._contact_force().abs() > 1e-3).sum())
         wall, agents, obstacles = env._move_compiled(action)
         assert torch.equal(env.trail, trail_ref)
         pos, vel = env.pos, env.vel
-        env.pos, env.vel = saved
+        env.pos, env.vel, env.trail = saved  # the rollout goes on from the torch state
         wall_ref = env._integrate(force + env._contact_force())
         agents_ref, obstacles_ref = env._collisions()
         torch.testing.assert_close(pos, env.pos, rtol=0, atol=1e-6)
@@ -171,27 +171,31 @@ def test_compiled_physics_and_observation_equal_torch_up_to_rounding(config):
 
 def test_collision_counts_at_the_touching_distance_equal_torch():
     """The compiled counts skip the square root for pairs clearly apart; within a few float32
-    steps of the touching distance they must still answer as ``_collisions`` does."""
+    steps of the touching distance they must still answer as ``_collisions`` does. Random
+    offsets of up to 2e-6 relative give many distinct rounded distances on either side."""
     config = ExplorationConfig.explore4(contact_force=0.0)
-    steps = torch.tensor([-4e-7, -2e-7, -1e-7, 0.0, 1e-7, 2e-7, 4e-7, 5e-5, 1e-4, 3e-4])
+    gen = torch.Generator().manual_seed(0)
+    steps = torch.cat([(torch.rand(120, generator=gen) - 0.5) * 4e-6, torch.tensor([5e-5, 3e-4])])
     env = ExplorationEnv(config, num_envs=len(steps), seed=0)
     env.reset()
-    direction = torch.tensor([0.6, 0.8])
     agent_gap, obstacle_gap = 2 * config.body_radius, config.body_radius + config.obstacle_radius
-    pos = torch.tensor([[0.3, 0.3], [0.0, 0.0], [0.7, 0.3], [0.3, 0.8]]).repeat(len(steps), 1, 1)
-    pos[:, 1] = pos[:, 0] + (agent_gap * (1 + steps))[:, None] * direction
+    # Near the origin, where float32 positions are finest, so that the rounded distances
+    # resolve the offsets.
+    pos = torch.tensor([[0.045, 0.045], [0.0, 0.0], [0.045, 0.5], [0.5, 0.8]])
+    pos = pos.repeat(len(steps), 1, 1)
+    pos[:, 1] = pos[:, 0] + (agent_gap * (1 + steps))[:, None] * torch.tensor([0.6, 0.8])
     env.pos, env.vel = pos.clone(), torch.zeros_like(pos)
     env.active[:] = True
     env.obstacle_active[:] = False
     env.obstacle_active[:, 0] = True
-    env.obstacles[:, 0] = pos[:, 2] + (obstacle_gap * (1 - steps))[:, None] * direction
+    env.obstacles[:, 0] = pos[:, 2] + (obstacle_gap * (1 - steps))[:, None] * torch.tensor([1.0, 0])
     stay = torch.zeros(len(steps), env.n_agents, dtype=torch.int64)
     _, agent_hits, obstacle_hits = env._move_compiled(stay)
     assert torch.equal(env.pos, pos)  # nobody moved: the counts are at the set distances
     agent_ref, obstacle_ref = env._collisions()
     assert torch.equal(agent_hits, agent_ref) and torch.equal(obstacle_hits, obstacle_ref)
-    assert 0 < int(agent_ref[:, 0].sum()) < len(steps)  # both answers occur
-    assert 0 < int(obstacle_ref[:, 2].sum()) < len(steps)
+    for hits in (agent_ref[:, 0], obstacle_ref[:, 2]):  # both answers occur, many times
+        assert 20 < int(hits.sum()) < len(steps) - 20
 
 
 TWINS = {
