@@ -218,10 +218,6 @@ class CoverageRaster:
         grid = torch.from_numpy(cells).to(torch.bool)
         return grid if env is None else grid[0]
 
-    def grid(self, env: int = 0) -> torch.Tensor:
-        """The covered cells of one environment as a [G, G] bool image, row = y, column = x."""
-        return self.covered_grid(env)
-
     def known_around(self, centers: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         """Whether the points of a square grid around each center lie in a covered cell or
         outside the map: ``centers`` [B, N, 2], ``offsets`` [P] the grid's steps along either

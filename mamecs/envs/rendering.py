@@ -108,7 +108,7 @@ def render_state(env: ExplorationEnv, env_index: int = 0, size: int = 512) -> np
     side = float(cfg.map_size)
 
     # One host copy per tensor; everything below is numpy.
-    explored = env.raster.grid(b).cpu().numpy()
+    explored = env.raster.covered_grid(b).cpu().numpy()
     t = min(int(env.step_count[b]), cfg.max_steps)
     path = env.path[b, : t + 1].cpu().numpy()
     path_active = env.path_active[b, : t + 1].cpu().numpy()

@@ -41,7 +41,7 @@ def test_stamped_cells_are_exactly_the_cells_whose_center_is_inside(x, y, radius
     centers = torch.tensor([[[x, y]]], dtype=torch.float64)
     new, seen = raster.stamp(centers, torch.ones(1, 1, dtype=torch.bool), radius)
     expected = brute_force_disc(raster, (x, y), radius)
-    assert torch.equal(raster.grid(0), expected)
+    assert torch.equal(raster.covered_grid(0), expected)
     assert raster.covered_cells.item() == expected.sum().item()
     assert new.item() == pytest.approx(expected.sum().item() * raster.cell_area)
     assert seen.item() == 0.0
@@ -94,7 +94,7 @@ def test_a_stray_disc_covers_only_map_cells_and_far_ones_nothing():
     new, seen = raster.stamp(far, torch.ones(1, 3, dtype=torch.bool), R)
     edge = brute_force_disc(raster, (1.02, 0.5), R)
     assert new[0, :2].tolist() == [0.0, 0.0] and seen.sum().item() == 0.0
-    assert torch.equal(raster.grid(0), edge) and edge.any()
+    assert torch.equal(raster.covered_grid(0), edge) and edge.any()
 
 
 @given(st.floats(-0.1, 1.1), st.floats(-0.1, 1.1))
@@ -103,7 +103,7 @@ def test_known_around_reads_the_cell_under_each_grid_point(x, y):
     raster.stamp(torch.tensor([[[0.4, 0.6], [0.7, 0.2]]]), torch.ones(1, 2, dtype=torch.bool), R)
     offsets = torch.linspace(-0.2, 0.2, 9)
     known = raster.known_around(torch.tensor([[[x, y]]]), offsets)[0, 0]
-    grid = raster.grid(0)
+    grid = raster.covered_grid(0)
     # The points in float32, as the raster sees them; a cell is 1/32 wide.
     xs = ((torch.tensor(x, dtype=torch.float32) + offsets) * 32).floor().long().tolist()
     ys = ((torch.tensor(y, dtype=torch.float32) + offsets) * 32).floor().long().tolist()
@@ -143,7 +143,7 @@ def test_environments_are_independent_and_partial_reset_clears_only_its_own():
             assert torch.equal(new[b : b + 1], new_b) and torch.equal(seen[b : b + 1], seen_b)
     kept = batched.covered_grid()
     batched.reset(torch.tensor([False, True, False]))
-    assert batched.covered_cells[1] == 0 and not batched.grid(1).any()
+    assert batched.covered_cells[1] == 0 and not batched.covered_grid(1).any()
     assert torch.equal(batched.covered_grid()[[0, 2]], kept[[0, 2]])
     assert torch.equal(
         batched.covered_cells[[0, 2]], torch.stack([r.covered_cells[0] for r in alone])[[0, 2]]
@@ -157,7 +157,7 @@ def test_running_count_matches_the_grid():
     for t in range(walks.shape[0]):
         raster.stamp(walks[t], active, R)
     for b in range(2):
-        assert raster.covered_cells[b].item() == raster.grid(b).sum().item()
+        assert raster.covered_cells[b].item() == raster.covered_grid(b).sum().item()
 
 
 @pytest.mark.parametrize("seed", range(4))

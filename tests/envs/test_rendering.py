@@ -109,7 +109,7 @@ def test_explored_pixels_match_the_raster_after_a_rollout() -> None:
     random_steps(env, 20, seed=3)
     cfg, size = env.config, 256
     frame = render_state(env, size=size)
-    grid = env.raster.grid(0).numpy()
+    grid = env.raster.covered_grid(0).numpy()
     g = grid.shape[0]
     axis = np.linspace(0.02, 0.98, 49)
     points = np.stack(np.meshgrid(axis, axis), -1).reshape(-1, 2)
