@@ -311,10 +311,13 @@ class CoverageRaster:
         """``stamp`` through ``kernels.stamp_discs``, with ``_disc_rows``'s constants, into
         the raster's state or the given ``bits`` and ``covered`` arrays."""
         self._check_discs(centers, active, radius)
-        centers, active = centers.detach(), active.detach()
-        if not bool(torch.isfinite(centers).all(-1).logical_or_(~active).all()):
+        centers, active = centers.detach().contiguous(), active.detach().contiguous()
+        # numpy's test of the whole array first: a few torch ops on [B, N, 2] cost more than
+        # the stamp of a handful of discs, and only an active disc must be finite.
+        if not np.isfinite(centers.numpy()).all():
             bad = centers[active & ~torch.isfinite(centers).all(-1)][:4].tolist()
-            raise ValueError(f"active disc centers must be finite, got {bad}")
+            if bad:
+                raise ValueError(f"active disc centers must be finite, got {bad}")
         b, n = centers.shape[:2]
         new_cells = np.empty((b, n))
         seen_cells = np.empty((b, n))
@@ -327,8 +330,8 @@ class CoverageRaster:
         kernels.stamp_discs(
             self.bit_words() if bits is None else bits,
             self.covered_cells.numpy() if covered is None else covered,
-            centers.contiguous().numpy(),
-            active.contiguous().numpy(),
+            centers.numpy(),
+            active.numpy(),
             self._grid(radius),
             new_cells,
             seen_cells,

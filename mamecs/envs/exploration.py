@@ -429,8 +429,13 @@ class ExplorationEnv(EnvBase):
         every slot holds one agent per step and the departed agent's last disc is recorded.
         """
         cfg = self.config
-        body = self.pos[:, :, None] - self._arrival_points[None, None]  # [B, N, 4, 2]
-        occupied = ((body.norm(dim=-1) < 2 * cfg.body_radius) & self.active[..., None]).any(1)
+        # A point is occupied by an active body closer than 2 r, from squared distances, x
+        # and y apart: torch's norm over a last dim of 2 costs more than the rest of the wave.
+        points = self._arrival_points  # [4, 2]
+        dx = self.pos[..., 0, None] - points[:, 0]  # [B, N, 4]
+        dy = self.pos[..., 1, None] - points[:, 1]
+        near = dx.square_().add_(dy.square_()) < (2 * cfg.body_radius) ** 2
+        occupied = (near & self.active[..., None]).any(1)
         keys = torch.rand(self.num_envs, 4, generator=self._generator, device=self.device)
         order = (keys + occupied.float() * 2.0).argsort(-1)  # free points first, shuffled
         free_points = (~occupied).sum(1)

@@ -106,6 +106,25 @@ def test_fused_attention_and_shared_state_change_the_cost_not_the_values(shared)
     assert (q_all[1] == 0).all()  # nobody active
 
 
+def test_a_shared_state_is_left_intact_for_the_next_joint_action():
+    """One state serves several joint actions (the loss's regression and baseline), with or
+    without gradients: the forward never writes into it, and each gives the Q of a forward
+    from scratch."""
+    obs, action, mask = inputs(5)
+    other = action.roll(1, dims=-1)  # another one-hot joint action
+    net = critic()
+    for grad in (False, True):
+        with torch.set_grad_enabled(grad):
+            state = net.state_features(obs)
+            before = [t.detach().clone() for t in state]
+            for joint in (action, other, action):
+                q_shared, _ = net(obs, joint, mask, state=state)
+                q_alone, _ = net(obs, joint, mask)
+                torch.testing.assert_close(q_shared, q_alone, rtol=0, atol=0)
+            for kept, was in zip(state, before, strict=True):
+                assert torch.equal(kept.detach(), was)
+
+
 def test_logit_penalty_is_skipped_only_without_weights_and_without_gradients():
     obs, action, mask = inputs(4)
     net = critic(attention_logit_reg=1e-3)
