@@ -641,6 +641,7 @@ def observe(
                 if obstacle_active[e, j]:
                     present[n_present] = j
                     n_present += 1
+            env = bits[e]
             rank = -1
             for i in range(n):
                 row = out[e, i]
@@ -689,7 +690,6 @@ def observe(
                     else:
                         row[at : at + 3] = 0.0
                     at += 3
-                env = bits[e]
                 _patch(env, px, py, offsets, x0, y0, fcw, fch, g, pad, row_words, cols, patch, 0)
                 for c in range(patch_cells):
                     row[at + c] = patch[c]
