@@ -22,6 +22,10 @@ sampling actor, batches of ``CollectorConfig.frames_per_batch`` frames (one 60-s
 of every environment), the best of ``--rounds`` batches after one untimed batch. A frame is
 one environment advanced one step; agent-steps count the active slots.
 
+``--precision`` sets the critics' arithmetic, one row set per value (default: float32 and
+``auto``, the trainer's default, which is bfloat16 mixed precision on a CPU with AMX): both
+critics run at the same precision in a row set, so its ratio is that of batching alone.
+
 ``--threads 1 2`` runs the whole table once per torch thread count (default: torch's own,
 one per core). On a machine shared with other jobs, several threads wait for each other at
 every op, so a multi-thread row partly measures the neighbours; the 1-thread row does not.
@@ -46,6 +50,7 @@ from mamecs.configs import AlgorithmConfig, CollectorConfig, CriticConfig, EnvCo
 from mamecs.envs import ExplorationConfig
 from mamecs.losses import MAMECSLoss
 from mamecs.modules import LoopedAttentionCritic, make_policy_network
+from mamecs.modules.precision import PRECISIONS, cpu_has_amx, resolve_precision
 from mamecs.train import optimise
 
 N_ACTIONS = 5
@@ -139,10 +144,13 @@ def timed_round(update, batch: TensorDict, updates: int, device) -> float:
     return (time.perf_counter() - start) / updates
 
 
-def bench(n_agents: int, batch_size: int, updates: int, rounds: int, device) -> None:
+def bench(
+    n_agents: int, batch_size: int, updates: int, rounds: int, precision: str, device
+) -> None:
     obs_dim = ExplorationConfig(n_agents_max=n_agents).observation_dim
-    # The trainer's critic: hidden 128, 4 heads, MAAC's 1/N gradient scaling and logit penalty.
-    batched = build_critic(CriticConfig(), obs_dim, N_ACTIONS, n_agents)
+    # The trainer's critic: hidden 128, 4 heads, MAAC's 1/N gradient scaling and logit
+    # penalty; both critics compute at the same precision.
+    batched = build_critic(CriticConfig(precision=precision), obs_dim, N_ACTIONS, n_agents)
     looped = LoopedAttentionCritic(
         obs_dim,
         N_ACTIONS,
@@ -151,6 +159,7 @@ def bench(n_agents: int, batch_size: int, updates: int, rounds: int, device) -> 
         n_heads=batched.n_heads,
         grad_scale_shared=batched.grad_scale_shared,
         attention_logit_reg=batched.attention_logit_reg,
+        precision=precision,
     )
     looped.load_state_dict(batched.state_dict())
     batch = replay_batch(batch_size, n_agents, obs_dim, device)
@@ -180,7 +189,7 @@ def bench(n_agents: int, batch_size: int, updates: int, rounds: int, device) -> 
             ratio = best["looped", kind] / best["batched", kind] if name == "batched" else 1.0
             cells += [f"{1e3 * best[name, kind]:.1f}", f"{ratio:.2f}"]
         print(
-            f"| {n_agents} | {torch.get_num_threads()} | {name} | {batch_size} | "
+            f"| {n_agents} | {torch.get_num_threads()} | {precision} | {name} | {batch_size} | "
             f"{' | '.join(cells)} | {gap:.1e} |"
         )
 
@@ -232,9 +241,17 @@ def main() -> None:
         help="torch thread counts, one table row set each (default: one per core)",
     )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument(
+        "--precision",
+        nargs="+",
+        choices=PRECISIONS,
+        default=["float32", "auto"],
+        help="the critics' precisions, one row set each (auto: the trainer's default here)",
+    )
     args = parser.parse_args()
     tune_malloc()  # process-wide: every contender gets it alike
     device = torch.device(args.device)
+    precisions = dict.fromkeys(resolve_precision(p, device) for p in args.precision)
     batch = args.batch or (64 if args.quick else 1024)
     updates = args.updates or (2 if args.quick else 4)
     rounds = args.rounds or (2 if args.quick else 8)
@@ -242,18 +259,20 @@ def main() -> None:
     print(
         f"machine: {cpu_model()}, torch {torch.__version__}, torchrl {version('torchrl')}, "
         f"tensordict {version('tensordict')}, python {platform.python_version()}; "
-        f"device {device}{gpu}"
+        f"device {device}{gpu}; AMX: {cpu_has_amx()}, so the trainer's critic.precision=auto "
+        f"is {resolve_precision('auto', device)}"
     )
     print(f"\n## MAMECSLoss update times, best of {rounds} rounds of {updates} updates")
     print(
-        "| agents | threads | critic | batch | ms/update | speed-up | ms/critic update | "
-        "speed-up | loss gap |"
+        "| agents | threads | precision | critic | batch | ms/update | speed-up | "
+        "ms/critic update | speed-up | loss gap |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for threads in args.threads:
         torch.set_num_threads(threads)
         for n_agents in args.agents:
-            bench(n_agents, batch, updates, rounds, device)
+            for precision in precisions:
+                bench(n_agents, batch, updates, rounds, precision, device)
     print(f"\n## Collection (the trainer's Collector), best of {rounds} batches")
     print("| agents | threads | num_envs | frames/batch | frames/s | agent-steps/s | ms/batch |")
     print("|---|---|---|---|---|---|---|")

@@ -57,6 +57,7 @@ def build_critic(cfg: CriticConfig, obs_dim: int, n_actions: int, n_agents: int)
             shared_encoders=cfg.shared_encoders,
             grad_scale_shared=cfg.grad_scale_shared,
             attention_logit_reg=cfg.attention_logit_reg,
+            precision=cfg.precision,
         )
     raise ValueError(f"critic.name={cfg.name!r}: unknown critic")
 

@@ -27,6 +27,9 @@ ARCHITECTURE_KEYS = (
     ("critic",),
     ("policy",),
 )
+# Entries within those that change how the networks compute, not what they are: a run may
+# resume under another value.
+RUNTIME_KEYS = (("critic", "precision"),)
 
 
 class CheckpointError(RuntimeError):
@@ -75,6 +78,9 @@ def _lookup(config: dict[str, Any], key: tuple[str, ...]) -> Any:
     value: Any = config
     for part in key:
         value = value.get(part) if isinstance(value, dict) else None
+    if isinstance(value, dict):
+        runtime = {k[-1] for k in RUNTIME_KEYS if k[:-1] == key}
+        value = {name: entry for name, entry in value.items() if name not in runtime}
     return value
 
 

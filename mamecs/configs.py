@@ -15,6 +15,7 @@ from hydra.core.config_store import ConfigStore
 
 from mamecs.envs.config import ExplorationConfig
 from mamecs.envs.kernels import BACKENDS
+from mamecs.modules.precision import PRECISIONS
 
 PRESETS = ("explore4", "explore16")
 
@@ -94,9 +95,17 @@ class CriticConfig:
     shared_encoders: bool = True
     grad_scale_shared: bool = True  # MAAC's 1/N scaling of the shared modules' gradients
     attention_logit_reg: float = 1e-3  # MAAC's penalty on squared attention logits
+    # The critic's products: bfloat16 mixed precision on a CPU with AMX (auto), or as named.
+    precision: str = "auto"
 
     def __post_init__(self) -> None:
         _need(self.name == "attention", "critic.name", self.name, "only 'attention' is available")
+        _need(
+            self.precision in PRECISIONS,
+            "critic.precision",
+            self.precision,
+            f"must be one of {PRECISIONS}",
+        )
         _positive("critic", self, "hidden_dim", "n_heads")
         _need(
             self.hidden_dim % self.n_heads == 0,

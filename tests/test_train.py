@@ -52,6 +52,7 @@ def test_default_config_composes_to_the_papers_hyperparameters():
     assert cfg.algorithm.gamma == 0.99 and cfg.algorithm.alpha == 0.2
     assert cfg.algorithm.batch_size == 1024 and cfg.algorithm.updates_per_batch == 4
     assert cfg.critic.hidden_dim == 128 and cfg.critic.n_heads == 4
+    assert cfg.critic.precision == "auto"
     assert cfg.env.preset == "explore4"
     assert to_train_config(compose_config("env=explore16")).env.preset == "explore16"
 
@@ -66,6 +67,7 @@ def test_default_config_composes_to_the_papers_hyperparameters():
         (["+env.overrides.lifetime=0"], "lifetime"),
         (["+env.overrides.lifetme=10"], "lifetme"),
         (["env.backend=jit"], "env.backend"),
+        (["critic.precision=fp16"], "critic.precision"),
     ],
 )
 def test_out_of_range_values_are_rejected_by_name(overrides, name):
@@ -114,8 +116,14 @@ def test_train_resume_evaluate_and_record(tmp_path, recorder):
     state = load_checkpoint(run / "checkpoints" / "last.pt")
     assert state["frames"] == 960
 
-    # Resuming with a longer budget continues from the checkpoint's frame count.
-    train(tiny_config(total_frames=1440, resume=str(run)), tmp_path / "ignored")
+    # Resuming with a longer budget continues from the checkpoint's frame count; the critic's
+    # precision is how it computes, not what it is, so it may change on resume.
+    resumed = tiny_config(
+        critic=CriticConfig(hidden_dim=32, n_heads=2, precision="float32"),
+        total_frames=1440,
+        resume=str(run),
+    )
+    train(resumed, tmp_path / "ignored")
     rows = read_metrics(run / "metrics.csv")
     assert rows[-1]["frames"] == 1440
     assert load_checkpoint(run / "checkpoints" / "last.pt")["updates"] > state["updates"]

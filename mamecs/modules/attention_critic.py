@@ -36,6 +36,8 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
+from mamecs.modules import precision as mixed
+
 OBSERVATION_KEY: NestedKey = ("agents", "observation")
 ACTION_KEY: NestedKey = ("agents", "action")
 MASK_KEY: NestedKey = ("agents", "mask")
@@ -241,6 +243,10 @@ class AttentionCritic(nn.Module):
             ``scale_shared_grads``); N is the number of slots.
         attention_logit_reg: coefficient of MAAC's penalty on the squared (unscaled)
             attention logits; 0 disables it. MAAC uses 1e-3.
+        precision: ``"float32"``, ``"bfloat16"`` (mixed precision: the layers' products in
+            bfloat16, the Q head, the attention weights and the penalty in float32) or
+            ``"auto"`` (bfloat16 on a CPU with AMX, else float32); see
+            ``mamecs.modules.precision``. The outputs are float32 either way.
 
     ``forward(obs [B, N, D], action [B, N, |A|], mask [B, N])`` returns
     ``(q_all [B, N, |A|], attention [B, H, N, N])``. Inactive slots get ``q_all = 0`` and
@@ -259,12 +265,14 @@ class AttentionCritic(nn.Module):
         shared_encoders: bool = True,
         grad_scale_shared: bool = True,
         attention_logit_reg: float = 0.0,
+        precision: str = "float32",
     ) -> None:
         super().__init__()
         check_heads(hidden_dim, n_heads)
         self.obs_dim, self.action_dim, self.n_agents = obs_dim, action_dim, n_agents
         self.hidden_dim, self.n_heads = hidden_dim, n_heads
         self.head_dim = hidden_dim // n_heads
+        self.precision = mixed.check_precision(precision)
         self.shared_encoders = shared_encoders
         self.attention_logit_reg = attention_logit_reg
         per_agent = None if shared_encoders else n_agents
@@ -303,13 +311,14 @@ class AttentionCritic(nn.Module):
         the stored actions and its policy baseline at sampled ones).
         """
         hid = self.hidden_dim
-        obs = self._rows(obs)
-        s = _leaky_relu(self.state_encoder(obs))
-        return StateFeatures(
-            sa_obs=self.sa_encoder(obs, columns=slice(0, self.obs_dim)),
-            query=self.query(s),
-            head_state=self.q_fc1(s, columns=slice(0, hid)),
-        )
+        with mixed.autocast(self.precision, obs.device):
+            obs = self._rows(obs)
+            s = _leaky_relu(self.state_encoder(obs))
+            return StateFeatures(
+                sa_obs=self.sa_encoder(obs, columns=slice(0, self.obs_dim)),
+                query=self.query(s),
+                head_state=self.q_fc1(s, columns=slice(0, hid)),
+            )
 
     def _rows(self, x: torch.Tensor) -> torch.Tensor:
         """``x`` [..., N, F] as the rows [B * N, F] that shared layers take (per-slot layers
@@ -340,9 +349,19 @@ class AttentionCritic(nn.Module):
         Returns:
             q_all ``[B, N, |A|]`` and attention ``[B, H, N, N]`` (row i: alpha_i.^h) or None.
         """
+        with mixed.autocast(self.precision, obs.device):
+            return self._forward(obs, action, mask.to(torch.bool), need_weights, state)
+
+    def _forward(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        mask: torch.Tensor,
+        need_weights: bool,
+        state: StateFeatures | None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         *batch, n, _ = obs.shape
         h, d, hid = self.n_heads, self.head_dim, self.hidden_dim
-        mask = mask.to(torch.bool)
         if state is None:
             state = self.state_features(obs)
         action = self._rows(action.to(obs.dtype))
@@ -357,7 +376,9 @@ class AttentionCritic(nn.Module):
         value = heads(_leaky_relu(self.value(e)))
         allowed = attention_mask(mask)  # [B, N, N]
         penalised = bool(self.attention_logit_reg) and (need_weights or torch.is_grad_enabled())
-        logits = query @ key.transpose(-1, -2) if need_weights or penalised else None
+        # float32 (a no-op unless the products ran in bfloat16): the weights and the penalty
+        # are outputs.
+        logits = (query @ key.transpose(-1, -2)).float() if need_weights or penalised else None
         attention = None
         if need_weights:
             # Scaled dot product, as MAAC and "Attention is all you need" do (eq. 3 is unscaled).
@@ -368,7 +389,8 @@ class AttentionCritic(nn.Module):
         message = message.transpose(-3, -2).reshape(e.shape)  # x_i
         hidden = self.q_fc1(message, columns=slice(hid, None), add=state.head_state)
         hidden = _leaky_relu(hidden)
-        q_all = self.q_fc2(hidden).view(*batch, n, self.action_dim) * mask[..., None]
+        with mixed.float32(hidden.device):
+            q_all = self.q_fc2(hidden.float()).view(*batch, n, self.action_dim) * mask[..., None]
         self.last_logit_penalty = (
             self._logit_penalty(logits, allowed.unsqueeze(-3), mask) if penalised else None
         )

@@ -16,13 +16,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mamecs.modules import precision as mixed
 from mamecs.modules.attention_critic import AgentLinear, check_heads, scale_grad
 
 
 class LoopedAttentionCritic(nn.Module):
     """MAAC's per-agent, per-head attention critic; same signature as ``AttentionCritic``.
 
-    Args: as ``AttentionCritic`` with ``shared_encoders=True``.
+    Args: as ``AttentionCritic`` with ``shared_encoders=True``. Under ``precision="bfloat16"``
+    the layers' products run in bfloat16 and the Q head and the attention weights in float32,
+    as there; MAAC sums the weighted values elementwise, which stays float32 here.
 
     ``forward(obs [B, N, D], action [B, N, |A|], mask [B, N])`` returns
     ``(q_all [B, N, |A|], attention [B, H, N, N])``.
@@ -37,12 +40,14 @@ class LoopedAttentionCritic(nn.Module):
         n_heads: int = 4,
         grad_scale_shared: bool = True,
         attention_logit_reg: float = 0.0,
+        precision: str = "float32",
     ) -> None:
         super().__init__()
         check_heads(hidden_dim, n_heads)
         self.obs_dim, self.action_dim, self.n_agents = obs_dim, action_dim, n_agents
         self.hidden_dim, self.n_heads = hidden_dim, n_heads
         self.head_dim = hidden_dim // n_heads
+        self.precision = mixed.check_precision(precision)
         self.grad_scale_shared = grad_scale_shared
         self.attention_logit_reg = attention_logit_reg
         self.sa_encoder = AgentLinear(obs_dim + action_dim, hidden_dim)
@@ -66,6 +71,12 @@ class LoopedAttentionCritic(nn.Module):
         ]
 
     def forward(
+        self, obs: torch.Tensor, action: torch.Tensor, mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        with mixed.autocast(self.precision, obs.device):
+            return self._forward(obs, action, mask)
+
+    def _forward(
         self, obs: torch.Tensor, action: torch.Tensor, mask: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         n, d = self.n_agents, self.head_dim
@@ -103,7 +114,7 @@ class LoopedAttentionCritic(nn.Module):
                     continue
                 k = torch.stack([keys[j] for j in others], 1)  # [B, N-1, d]
                 v = torch.stack([values[j] for j in others], 1)
-                logits = torch.matmul(selectors[i][:, None, :], k.transpose(1, 2))[:, 0]
+                logits = torch.matmul(selectors[i][:, None, :], k.transpose(1, 2))[:, 0].float()
                 valid = mask[:, others] & mask[:, i : i + 1]  # [B, N-1]
                 scaled = (logits / math.sqrt(d)).masked_fill(~valid, float("-inf"))
                 scaled = torch.where(valid.any(-1, keepdim=True), scaled, 0.0)
@@ -119,7 +130,8 @@ class LoopedAttentionCritic(nn.Module):
         q_all = []
         for i in range(n):
             hidden = leaky(self.q_fc1(torch.cat([s_encodings[i], *messages[i]], -1)))
-            q_all.append(self.q_fc2(hidden) * mask[:, i : i + 1])
+            with mixed.float32(hidden.device):
+                q_all.append(self.q_fc2(hidden.float()) * mask[:, i : i + 1])
         attention = torch.stack([torch.stack(rows, 1) for rows in attention_rows], 1)
         if self.attention_logit_reg:
             active = mask.sum().clamp_min(1).to(obs.dtype)
