@@ -49,3 +49,10 @@ def recorder():
 @pytest.fixture
 def sweep():
     return load_experiment("sweep_ceiling")
+
+
+@pytest.fixture
+def train_bench(monkeypatch):
+    # bench_train imports its sibling experiments/machine.py
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    return load_experiment("bench_train")
