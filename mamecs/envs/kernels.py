@@ -167,30 +167,33 @@ def _lowest_bit(typingctx, word):
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _run(x, y, row_y, column, grid):
-    """First and last column of the cells of one grid row inside the disc; (1, 0) if none.
+def _disc_runs(x, y, first, column, grid, run_lo, run_hi):
+    """First and last column of the cells of the disc at (x, y) in each of its candidate
+    rows ``first`` .. ``first + n_rows - 1``, into ``run_lo`` and ``run_hi`` [n_rows]; (1, 0)
+    for a row with none.
 
-    ``CoverageRaster._disc_rows`` for one row: the ends from the circle's equation, moved out
-    by a hair, then in by one where the end cell's center fails the inside test.
+    ``CoverageRaster._disc_rows`` row by row: the ends from the circle's equation, moved out
+    by a hair, then in by one where the end cell's center fails the inside test. The loop has
+    no branch (its choices are selects), so the compiler vectorises it: its square roots
+    would otherwise take a good part of a stamp.
     """
-    r2, cw, xmin, hair = grid.r2, grid.cell_width, grid.xmin, grid.hair
-    dy2 = (row_y - y) * (row_y - y)
-    if not dy2 <= r2:  # also the padding rows, whose height is infinite
-        return 1, 0
-    half = math.sqrt(r2 - dy2) * grid.inv_cw
-    lo = np.ceil((column - hair) - half)
-    t = (lo + 0.5) * cw + xmin - x
-    if t * t + dy2 - r2 > 0.0:
-        lo += 1.0
-    neg_hi = np.ceil((-column - hair) - half)
-    t = (-neg_hi + 0.5) * cw + xmin - x
-    if t * t + dy2 - r2 > 0.0:
-        neg_hi += 1.0
-    # Clamped to the grid as floats, so that no far-off center overflows an int.
-    lo, hi = max(lo, 0.0), min(-neg_hi, grid.g - 1.0)
-    if not lo <= hi:
-        return 1, 0
-    return int(lo), int(hi)
+    r2, cw, xmin, hair, inv_cw = grid.r2, grid.cell_width, grid.xmin, grid.hair, grid.inv_cw
+    last_column = grid.g - 1.0
+    for k in range(run_lo.shape[0]):
+        row_y = grid.row_y[first + k]
+        dy2 = (row_y - y) * (row_y - y)  # infinite on the padding rows
+        half = math.sqrt(max(r2 - dy2, 0.0)) * inv_cw
+        lo = np.ceil((column - hair) - half)
+        t = (lo + 0.5) * cw + xmin - x
+        lo = lo + 1.0 if t * t + dy2 - r2 > 0.0 else lo
+        neg_hi = np.ceil((-column - hair) - half)
+        t = (-neg_hi + 0.5) * cw + xmin - x
+        neg_hi = neg_hi + 1.0 if t * t + dy2 - r2 > 0.0 else neg_hi
+        # Clamped to the grid as floats, so that no far-off center overflows an int.
+        lo, hi = max(lo, 0.0), min(-neg_hi, last_column)
+        empty = not (dy2 <= r2 and lo <= hi)
+        run_lo[k] = 1 if empty else np.int64(lo)
+        run_hi[k] = 0 if empty else np.int64(hi)
 
 
 @njit(inline="always", boundscheck=False, cache=True)
@@ -223,16 +226,6 @@ def _prefetch_discs(env, centers, active, grid):
                     _prefetch(env, r * grid.row_words + word)
 
 
-@njit(inline="always", boundscheck=False, cache=True)
-def _disc_words(x, y, grid, r, column):
-    """Row r's run of the disc at (x, y) as (first word, last word, lo, hi) cells; an empty
-    run has last word < first word."""
-    lo, hi = _run(x, y, grid.row_y[r], column, grid)
-    if hi < lo:
-        return 0, -1, lo, hi
-    return lo >> 6, hi >> 6, lo, hi
-
-
 @njit(parallel=True, boundscheck=False, cache=True)
 def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scratch, claims):
     """``CoverageRaster.stamp`` on the compiled raster ``bits`` [B, words] uint64 (a bit per
@@ -263,6 +256,8 @@ def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scr
         claim_disc = np.empty(n * n_rows * width, np.int64)
         claim_word = np.empty(n * n_rows * width, np.int64)
         claim_bits = np.empty(n * n_rows * width, np.uint64)
+        run_lo = np.empty(n_rows, np.int64)
+        run_hi = np.empty(n_rows, np.int64)
         last = (chunk + 1) * b // chunks - 1
         for e in range(chunk * b // chunks, last + 1):
             if e < last:
@@ -279,11 +274,14 @@ def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scr
                     continue
                 inside = 0
                 fresh = np.uint64(0)
-                for r in range(first, first + n_rows):
-                    w0, w1, lo, hi = _disc_words(x, y, grid, r, column)
-                    inside += max(hi - lo + 1, 0)
-                    for w in range(w0, w1 + 1):
-                        i = r * row_words + w
+                _disc_runs(x, y, first, column, grid, run_lo, run_hi)
+                for k in range(n_rows):
+                    lo, hi = run_lo[k], run_hi[k]
+                    if hi < lo:
+                        continue
+                    inside += hi - lo + 1
+                    for w in range(lo >> 6, (hi >> 6) + 1):
+                        i = (first + k) * row_words + w
                         new = _bits(max(lo - 64 * w, 0), min(hi - 64 * w, 63)) & ~env[i]
                         if new == 0:
                             continue
