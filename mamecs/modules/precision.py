@@ -32,6 +32,7 @@ def cpu_has_amx() -> bool:
 
 
 def check_precision(precision: str) -> str:
+    """``precision`` itself, if it is one of ``PRECISIONS``; else a ValueError naming it."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     return precision
