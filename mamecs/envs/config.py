@@ -54,6 +54,9 @@ class ExplorationConfig:
     max_step_length: float = 1.5  # speed cap, in r per step
     contact_force: float = 100.0  # MPE's soft contact between bodies; 0 turns it off
     contact_margin: float = 1e-3
+    # Contact forces vanish past this many margins beyond touching: MPE's softplus is there
+    # below e^-15 (3e-7) of its value at touch, a move far under float32's resolution.
+    contact_cutoff: float = 15.0
 
     # --- reward R = info_gain + C * r_coll + F(S_inter)
     info_gain_scale: float = 1.0  # info gain is in units of one disc area pi r^2, times this
@@ -161,6 +164,7 @@ class ExplorationConfig:
         for key in (
             "map_size", "exploration_radius", "body_radius", "obstacle_radius", "dt", "mass",
             "force_scale", "max_step_length", "visual_range", "patch_extent", "contact_margin",
+            "contact_cutoff",
         ):  # fmt: skip
             positive(key)
         for key in (

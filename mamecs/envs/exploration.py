@@ -304,16 +304,20 @@ class ExplorationEnv(EnvBase):
         return action.to(self.pos.dtype) * cfg.force_scale
 
     def _contact_force(self) -> torch.Tensor:
-        """MPE's soft contact forces between overlapping bodies, [B, N, 2]; obstacles are fixed."""
+        """MPE's soft contact forces between overlapping bodies, [B, N, 2]; obstacles are fixed.
+
+        A pair farther than ``contact_cutoff`` margins beyond touching pushes with zero force
+        (the compiled step then skips its square root and exponential).
+        """
         cfg = self.config
         if cfg.contact_force == 0.0:
             return torch.zeros_like(self.pos)
 
         def push(delta: torch.Tensor, dist_min: float, valid: torch.Tensor) -> torch.Tensor:
             dist = delta.norm(dim=-1).clamp(min=1e-9)
-            depth = cfg.contact_margin * torch.nn.functional.softplus(
-                -(dist - dist_min) / cfg.contact_margin
-            )
+            z = -(dist - dist_min) / cfg.contact_margin
+            depth = cfg.contact_margin * torch.nn.functional.softplus(z)
+            valid = valid & (z >= -cfg.contact_cutoff)
             return (cfg.contact_force * depth / dist * valid)[..., None] * delta
 
         pair = self.active[:, :, None] & self.active[:, None, :] & self._not_self
@@ -376,6 +380,7 @@ class ExplorationEnv(EnvBase):
             self.obstacle_active.numpy(),
             f32(cfg.contact_force),
             f32(cfg.contact_margin),
+            f32(cfg.contact_cutoff),
             f32(2 * cfg.body_radius),
             f32(cfg.body_radius + cfg.obstacle_radius),
             f32(1.0 - cfg.damping),

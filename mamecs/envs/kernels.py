@@ -400,20 +400,21 @@ def known_around(bits, centers, offsets, xmin, ymin, cw, ch, g, pad, row_words, 
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _push(dx, dy, dist_min, strength, margin):
+def _push(dx, dy, dist_min, strength, margin, cutoff):
     """MPE's soft contact force on a body at offset (dx, dy) from another, as in
-    ``ExplorationEnv._contact_force``: strength * margin * softplus(-(d - d_min) / margin) / d."""
-    # torch's softplus, log1p(exp(z)) below its threshold 20. Far apart (z < -104) exp(z) is
-    # below float32's smallest number, so the force is 0 without calling exp; below -15,
-    # log1p(y) = y within float32 rounding. Most pairs are far: a squared distance beyond
-    # that reach (with a slack far above float32 rounding) answers 0 before the square root.
+    ``ExplorationEnv._contact_force``: strength * margin * softplus(z) / d with
+    z = -(d - d_min) / margin, and 0 where z < -cutoff."""
+    # Most pairs are far: a squared distance beyond the cutoff's reach (with a slack far
+    # above float32 rounding) answers 0 before the square root.
     d2 = np.float64(dx) * dx + np.float64(dy) * dy
-    reach = np.float64(dist_min) + 104.0 * np.float64(margin)
+    reach = np.float64(dist_min) + np.float64(cutoff) * np.float64(margin)
     if d2 > reach * reach * _SLACK:
         return np.float32(0.0), np.float32(0.0)
     dist = max(np.float32(math.sqrt(d2)), np.float32(1e-9))
     z = -(dist - dist_min) / margin
-    if z < np.float32(-104.0):
+    # torch's softplus, log1p(exp(z)) below its threshold 20; below -15, log1p(y) = y within
+    # float32 rounding, and below -104 exp(z) is below float32's smallest number.
+    if z < -cutoff or z < np.float32(-104.0):
         return np.float32(0.0), np.float32(0.0)
     if z > np.float32(20.0):
         soft = z
@@ -426,13 +427,13 @@ def _push(dx, dy, dist_min, strength, margin):
 
 
 @njit(inline="always", boundscheck=False, cache=True)
-def _pushes(x, y, bodies, present, skip, gap, strength, margin):
+def _pushes(x, y, bodies, present, skip, gap, strength, margin, cutoff):
     """The summed contact force on a body at (x, y) from the ``present`` [M] ``bodies``
     [M, 2] other than index ``skip``, summed in index order as torch's ``.sum``."""
     sx, sy = np.float32(0.0), np.float32(0.0)
     for j in range(bodies.shape[0]):
         if present[j] and j != skip:
-            px, py = _push(x - bodies[j, 0], y - bodies[j, 1], gap, strength, margin)
+            px, py = _push(x - bodies[j, 0], y - bodies[j, 1], gap, strength, margin, cutoff)
             sx += px
             sy += py
     return sx, sy
@@ -464,6 +465,7 @@ def advance_bodies(
     obstacle_active,
     strength,
     margin,
+    cutoff,
     agent_gap,
     obstacle_gap,
     keep,
@@ -477,10 +479,11 @@ def advance_bodies(
     obstacle_hits,
 ):
     """``ExplorationEnv``'s physics in place on ``pos``, ``vel`` [B, N, 2] float32: contact
-    forces (when ``strength`` > 0), integration with the speed cap and walls, then the
-    collision counts [B, N] at the new positions (as ``_contact_force``, ``_integrate`` and
-    ``_collisions``). ``trail`` [B, N, k, 2] moves up one place and takes each slot's
-    position from before the move, as ``ExplorationEnv._advance``'s concatenation does.
+    forces (when ``strength`` > 0; zero past ``cutoff`` margins beyond touching),
+    integration with the speed cap and walls, then the collision counts [B, N] at the new
+    positions (as ``_contact_force``, ``_integrate`` and ``_collisions``). ``trail``
+    [B, N, k, 2] moves up one place and takes each slot's position from before the move,
+    as ``ExplorationEnv._advance``'s concatenation does.
 
     The actions' force: discrete ``actions`` [B, N] index the rows of ``moves`` [K, 2] (the
     directions times the force scale; an index out of range is clamped, as in
@@ -504,9 +507,19 @@ def advance_bodies(
             for i in range(n):
                 if active[e, i]:
                     x, y = pos[e, i, 0], pos[e, i, 1]
-                    sx, sy = _pushes(x, y, pos[e], active[e], i, agent_gap, strength, margin)
+                    sx, sy = _pushes(
+                        x, y, pos[e], active[e], i, agent_gap, strength, margin, cutoff
+                    )
                     ox, oy = _pushes(
-                        x, y, obstacles[e], obstacle_active[e], -1, obstacle_gap, strength, margin
+                        x,
+                        y,
+                        obstacles[e],
+                        obstacle_active[e],
+                        -1,
+                        obstacle_gap,
+                        strength,
+                        margin,
+                        cutoff,
                     )
                     fx[i], fy[i] = sx + ox, sy + oy
         for i in range(n):

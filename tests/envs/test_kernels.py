@@ -297,3 +297,32 @@ def test_torch_thread_count_survives_the_first_kernel_launch(numba_too):
     probe = THREADS_PROBE.format(numba_too=numba_too)
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.split()[-1] == "1", out.stdout + out.stderr
+
+
+@pytest.mark.parametrize("cutoff", [15.0, 104.0])
+def test_contact_forces_vanish_past_the_cutoff_in_both_backends(cutoff):
+    """MPE's softplus push stops ``contact_cutoff`` margins beyond touching: a pair just
+    inside still pushes a body at rest (a tiny, nonzero velocity), one just beyond pushes it
+    with exactly zero force, in the torch step and the compiled one alike. At 104 margins
+    the cutoff lies where float32's exp underflows anyway: the untruncated model."""
+    config = ExplorationConfig.explore4(contact_cutoff=cutoff)
+    margins = torch.tensor([14.0, 14.9, 15.1, 16.0])  # beyond touching, per env
+    env = ExplorationEnv(config, num_envs=len(margins), seed=0)
+    env.reset()
+    gap = 2 * config.body_radius + margins * config.contact_margin
+    pos = torch.tensor([[0.2, 0.2], [0.0, 0.0], [0.8, 0.8], [0.8, 0.2]]).repeat(len(gap), 1, 1)
+    pos[:, 1] = pos[:, 0] + gap[:, None] * torch.tensor([0.6, 0.8])
+    env.pos, env.vel = pos.clone(), torch.zeros_like(pos)
+    env.active[:] = True
+    env.obstacle_active[:] = False
+    pushed = margins < cutoff
+    force = env._contact_force()
+    assert torch.equal(force[:, :2].abs().sum((1, 2)) > 0, pushed)
+    assert (force[:, 2:] == 0).all()
+    env._move_compiled(torch.zeros(len(gap), env.n_agents, dtype=torch.int64))
+    moving = env.vel[:, :2].abs().sum((1, 2)) > 0
+    assert torch.equal(moving, pushed)
+    env.vel = torch.zeros_like(pos)
+    env.pos = pos.clone()
+    env._integrate(force)
+    assert torch.equal(env.vel[:, :2].abs().sum((1, 2)) > 0, pushed)
