@@ -623,6 +623,10 @@ def observe(
         members = np.empty(n, np.int64)  # the environment's active agents, in slot order
         pair = np.empty((n, n), np.float32)  # their distances, indexed by rank in members
         present = np.empty(n_obstacles, np.int64)  # its active obstacles, in slot order
+        # The agents or obstacles in range of one agent (one spare place: each candidate is
+        # written before it is counted).
+        near_j = np.empty(max(n, n_obstacles) + 1, np.int64)
+        near_d = np.empty(max(n, n_obstacles) + 1, np.float32)
         order = np.empty(max(k_agents, k_obstacles, 1), np.int64)
         dists = np.empty(max(k_agents, k_obstacles, 1), np.float32)
         cols = np.empty(p, np.int64)
@@ -670,11 +674,16 @@ def observe(
                     row[at] = (trail[e, i, t, 0] - px) / scale
                     row[at + 1] = (trail[e, i, t, 1] - py) / scale
                     at += 2
+                # The candidates in range are gathered first without a branch (one that
+                # would often be mispredicted), then offered to the nearest-k list.
                 kept = 0
+                n_near = 0
                 for c in range(m if k_agents > 0 else 0):
                     d = pair[rank, c]
-                    if c != rank and d <= visual_range:
-                        kept = _keep_nearest(d, members[c], kept, k_agents, order, dists)
+                    near_j[n_near], near_d[n_near] = members[c], d
+                    n_near += (c != rank) & (d <= visual_range)
+                for c in range(n_near):
+                    kept = _keep_nearest(near_d[c], near_j[c], kept, k_agents, order, dists)
                 for slot in range(k_agents):
                     if slot < kept:
                         j = order[slot]
@@ -687,11 +696,14 @@ def observe(
                         row[at : at + 5] = 0.0
                     at += 5
                 kept = 0
+                n_near = 0
                 for c in range(n_present if k_obstacles > 0 else 0):
                     j = present[c]
                     d = _distance(obstacles[e, j, 0] - px, obstacles[e, j, 1] - py)
-                    if d <= visual_range:
-                        kept = _keep_nearest(d, j, kept, k_obstacles, order, dists)
+                    near_j[n_near], near_d[n_near] = j, d
+                    n_near += d <= visual_range
+                for c in range(n_near):
+                    kept = _keep_nearest(near_d[c], near_j[c], kept, k_obstacles, order, dists)
                 for slot in range(k_obstacles):
                     if slot < kept:
                         j = order[slot]
