@@ -121,6 +121,7 @@ def test_a_float32_critic_leaves_a_callers_autocast_alone_but_keeps_its_q_head_f
     with torch.autocast("cpu", dtype=torch.bfloat16):
         q_all, _ = exact(obs, action, mask)
     assert q_all.dtype == torch.float32
+    assert not torch.equal(q_all, exact(obs, action, mask)[0])  # the caller's bfloat16 ran
 
 
 @pytest.mark.parametrize("bad", ["fp16", "half", ""])
