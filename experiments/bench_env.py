@@ -31,10 +31,11 @@ spell from landing on one side of a ratio only.
 * VMAS ``dispersion`` (N agents, N food, no collisions), batched over ``num_envs`` on the same
   device; its discrete action space is Discrete(9) per agent (3 x 3 with diagonals), read from
   ``env.action_space``. VMAS loops over agents (and here food) in Python at every step.
-* MPE2 ``simple_spread`` (N agents, N landmarks, ``max_cycles=60``), PettingZoo parallel API,
-  one env, actions from ``action_space(agent).sample()``. MPE2 is not batched: its number is a
-  single-env loop, and the 64 / 1024 comparisons reuse it (a Python loop over K copies costs K
-  times as much per batched step, at the same env-steps/s).
+* MPE2 ``simple_spread`` (N agents, N landmarks, ``max_cycles=60``; ``simple_spread_v4`` from
+  mpe2 1.2 on, ``simple_spread_v3`` before), PettingZoo parallel API, one env, actions from
+  ``action_space(agent).sample()``. MPE2 is not batched: its number is a single-env loop, and
+  the 64 / 1024 comparisons reuse it (a Python loop over K copies costs K times as much per
+  batched step, at the same env-steps/s).
 * adapter: our PettingZoo ``ExplorationParallelEnv`` (one env, on the CPU, dict API, actions
   from its action spaces) against the same MPE2 numbers.
 
@@ -45,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import importlib
 import math
 import os
 import platform
@@ -65,6 +67,8 @@ from mamecs.envs.pettingzoo import ExplorationParallelEnv
 AGENTS = (4, 16)
 EPISODE = 60  # the exploration episode; MPE2 runs with max_cycles = EPISODE
 WARMUP_STEPS = 3
+# mpe2 1.2 renamed the module simple_spread_v4 (its new options default to v3's task).
+SIMPLE_SPREAD_VERSIONS = ("simple_spread_v4", "simple_spread_v3")
 
 # A window runs that many env steps and returns (steps done, agent-steps done over all envs).
 Window = Callable[[int], tuple[int, int]]
@@ -246,11 +250,21 @@ def pettingzoo_contender(name: str, env, n_agents: int, n_steps: int, note: str)
 def mpe2_simple_spread(n_agents: int, n_steps: int) -> Contender | Row:
     """MPE2 simple_spread, one env (MPE2 is not batched)."""
     try:
-        from mpe2 import simple_spread_v3
+        import mpe2
     except ImportError as error:
         return Row("MPE2 simple_spread", "episode", n_agents, 1, None, f"skipped: {error}")
-    env = simple_spread_v3.parallel_env(N=n_agents, max_cycles=EPISODE, continuous_actions=False)
-    return pettingzoo_contender("MPE2 simple_spread", env, n_agents, n_steps, "single env")
+    for name in SIMPLE_SPREAD_VERSIONS:
+        try:
+            simple_spread = importlib.import_module(f"mpe2.{name}")
+            break
+        except ImportError:
+            continue
+    else:
+        note = f"skipped: mpe2 {mpe2.__version__} has none of {SIMPLE_SPREAD_VERSIONS}"
+        return Row("MPE2 simple_spread", "episode", n_agents, 1, None, note)
+    env = simple_spread.parallel_env(N=n_agents, max_cycles=EPISODE, continuous_actions=False)
+    note = f"single env, {name} of mpe2 {mpe2.__version__}"
+    return pettingzoo_contender("MPE2 simple_spread", env, n_agents, n_steps, note)
 
 
 def adapter(n_agents: int, n_steps: int) -> Contender | Row:
