@@ -321,27 +321,33 @@ class CoverageRaster:
         b, n = centers.shape[:2]
         new_cells = np.empty((b, n))
         seen_cells = np.empty((b, n))
-        if self._stamp_scratch is None:  # zero, and left zero by every stamp
-            chunks, words = min(self.num_envs, kernels.STAMP_CHUNKS), self.bits.shape[1]
-            self._stamp_scratch = (
-                np.zeros((chunks, 2 * words), np.uint64),
-                np.zeros((chunks, words * kernels.WORD_BITS), np.uint16),
-            )
         kernels.stamp_discs(
             self.bit_words() if bits is None else bits,
             self.covered_cells.numpy() if covered is None else covered,
             centers.numpy(),
             active.numpy(),
-            self._grid(radius),
+            self.compiled_grid(radius),
             new_cells,
             seen_cells,
-            *self._stamp_scratch,
+            *self.stamp_scratch(),
         )
         area = self.cell_area
         new_area = torch.from_numpy(new_cells).mul_(area).to(centers.dtype)
         return new_area, torch.from_numpy(seen_cells).mul_(area).to(centers.dtype)
 
-    def _grid(self, radius: float) -> kernels.RasterGrid:
+    def stamp_scratch(self) -> tuple[np.ndarray, np.ndarray]:
+        """The compiled stamp's zero scratch (``kernels.stamp_discs``), made once: every stamp
+        leaves it zero."""
+        if self._stamp_scratch is None:
+            chunks, words = min(self.num_envs, kernels.STAMP_CHUNKS), self.bits.shape[1]
+            self._stamp_scratch = (
+                np.zeros((chunks, 2 * words), np.uint64),
+                np.zeros((chunks, words * kernels.WORD_BITS), np.uint16),
+            )
+        return self._stamp_scratch
+
+    def compiled_grid(self, radius: float) -> kernels.RasterGrid:
+        """The compiled stamp's constants for discs of ``radius``."""
         g, pad, (xmin, ymin, _, _) = self.resolution, self.pad_rows, self.box
         cw, ch = self.cell_width, self.cell_height
         return kernels.RasterGrid(

@@ -18,7 +18,7 @@ marks the step at which an agent's battery ran out, which is terminal for that a
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -26,13 +26,23 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from mamecs.envs import kernels
+from mamecs.envs import kernels, step_kernel
 from mamecs.envs.config import DISCRETE_DIRECTIONS, ExplorationConfig
 from mamecs.envs.coverage import CoverageRaster
 from mamecs.envs.geometry import lens_area, repeated_coverage_reward
 from mamecs.envs.kernels import resolve_backend
 
 METRIC_KEYS = ("exploration_rate", "collisions", "obstacle_collisions", "new_area")
+
+
+class Advance(NamedTuple):
+    """What a step leaves to ``ExplorationEnv._output`` beyond the state."""
+
+    departed: torch.Tensor  # [B, N, 1]: the agents whose battery ran out at this step
+    team_gain: torch.Tensor  # [B]: the team's new area
+    info_gain: torch.Tensor  # [B, N]
+    reward: torch.Tensor  # [B, N]
+    observation: torch.Tensor | None = None  # [B, N, D], where the step computed it
 
 
 class ExplorationEnv(EnvBase):
@@ -84,6 +94,9 @@ class ExplorationEnv(EnvBase):
         self._no_moves = torch.zeros(0, 2, device=dev)
         self._no_actions = torch.zeros(1, 1, dtype=torch.int64, device=dev)
         self._no_force = torch.zeros(1, 1, 2, device=dev)
+        # The compiled step's random inputs on a step that draws none.
+        self._no_candidates = np.zeros((0, 0, 0, 2), np.float32)
+        self._no_keys = np.zeros((0, 4), np.float32)
         self._arrival_points = torch.tensor(cfg.arrival_points(), device=dev)  # [4, 2]
         self._patch_offsets = torch.linspace(
             -cfg.patch_extent, cfg.patch_extent, cfg.patch_size, device=dev
@@ -210,11 +223,8 @@ class ExplorationEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._output(*self._advance(tensordict.get(("agents", "action"), None)))
 
-    def _advance(
-        self, action: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Advances every env one step; returns what ``_output`` needs beyond the state:
-        departed [B, N, 1], the team's new area [B], info gain [B, N] and reward [B, N].
+    def _advance(self, action: torch.Tensor | None) -> Advance:
+        """Advances every env one step; returns what ``_output`` needs beyond the state.
 
         Split from ``_step`` so that the PettingZoo adapter can read the state directly
         instead of through the output tensordict.
@@ -222,15 +232,14 @@ class ExplorationEnv(EnvBase):
         cfg = self.config
         if cfg.validate_actions:
             self._check_action(action)
+        if self.backend == "numba":
+            return self._advance_compiled(action)
         active = self.active
-        if self.backend == "numba":  # it moves the trail up too
-            wall_hit, agent_hits, obstacle_hits = self._move_compiled(action)
-        else:
-            previous = self.pos
-            force = self._action_force(action) * active[..., None] + self._contact_force()
-            wall_hit = self._integrate(force)
-            agent_hits, obstacle_hits = self._collisions()
-            self.trail = torch.cat([self.trail[:, :, 1:], previous[:, :, None]], 2)
+        previous = self.pos
+        force = self._action_force(action) * active[..., None] + self._contact_force()
+        wall_hit = self._integrate(force)
+        agent_hits, obstacle_hits = self._collisions()
+        self.trail = torch.cat([self.trail[:, :, 1:], previous[:, :, None]], 2)
         hits = agent_hits + obstacle_hits + wall_hit  # per agent, [B, N]
 
         new_area, seen_area = self.raster.stamp(self.pos, active, cfg.exploration_radius)
@@ -261,7 +270,105 @@ class ExplorationEnv(EnvBase):
         if self._any_env_at(cfg.arrival_every):
             self._arrive(ongoing & (self.step_count % cfg.arrival_every == 0), departed)
         self._record_path(departed)
-        return departed[..., None], team_gain, info_gain, reward
+        return Advance(departed[..., None], team_gain, info_gain, reward)
+
+    def _advance_compiled(self, action: torch.Tensor) -> Advance:
+        """``_advance`` and ``_observe`` through ``step_kernel.step_envs``, one pass per env."""
+        cfg, raster = self.config, self.raster
+        b, n = self.num_envs, self.n_agents
+        self._host_steps += 1
+        # The torch step's random draws, in its order and on the steps where it draws them.
+        m, count = cfg.obstacle_stage()
+        candidates = self._no_candidates
+        if count > 0 and self._any_env_at(m):
+            candidates = self._spawn_candidates(count).numpy()
+        keys = self._no_keys
+        if self._any_env_at(cfg.arrival_every):
+            keys = self._arrival_keys().numpy()
+        actions, moves, force = self._compiled_actions(action)
+        # New tensors for the state that the torch step replaces rather than updates, so that
+        # no one holding the old ones sees them change.
+        self.pos, self.vel, self.active = self.pos.clone(), self.vel.clone(), self.active.clone()
+        self.trail = self.trail.clone(memory_format=torch.contiguous_format)
+        reward = torch.empty(b, n)
+        info_gain = torch.empty(b, n)
+        team_gain = torch.empty(b)
+        departed = torch.empty(b, n, dtype=torch.bool)
+        observation = torch.empty(b, n, cfg.observation_dim)
+        step_kernel.step_envs(
+            self.pos.numpy(),
+            self.vel.numpy(),
+            self.trail.numpy(),
+            self.active.numpy(),
+            self.age.numpy(),
+            self.agent_id.numpy(),
+            self.next_id.numpy(),
+            self.step_count.numpy(),
+            self.obstacles.numpy(),
+            self.obstacle_active.numpy(),
+            self.collisions.numpy(),
+            self.obstacle_collisions.numpy(),
+            self.path.numpy(),
+            self.path_active.numpy(),
+            raster.bit_words(),
+            raster.covered_cells.numpy(),
+            actions,
+            moves,
+            force,
+            candidates,
+            keys,
+            self._arrival_points.numpy(),
+            self._patch_offsets.numpy(),
+            self._physics(),
+            self._rules(),
+            self._view(),
+            raster.compiled_grid(cfg.exploration_radius),
+            raster.compiled_grid(cfg.obstacle_radius),
+            *raster.stamp_scratch(),
+            reward.numpy(),
+            info_gain.numpy(),
+            team_gain.numpy(),
+            departed.numpy(),
+            observation.numpy(),
+        )
+        # The kernel leaves a disc that is not a number unstamped; only an unchecked action
+        # (validate_actions off) can make one. numpy's test of the whole array is the cheap one.
+        if not np.isfinite(self.pos.numpy()).all():
+            lost = ~torch.isfinite(self.pos).all(-1) & (self.active | departed)
+            if lost.any():
+                raise ValueError(
+                    f"agent positions must be finite, got {self.pos[lost][:4].tolist()} in "
+                    f"envs {lost.any(1).nonzero().flatten()[:4].tolist()} (an unchecked action?)"
+                )
+        return Advance(departed[..., None], team_gain, info_gain, reward, observation)
+
+    def _rules(self) -> step_kernel.Rules:
+        cfg, f32 = self.config, np.float32
+        m, count = cfg.obstacle_stage()
+        r = cfg.exploration_radius
+        s2, s3 = (math.pi - 2.0) * r * r, math.pi * r * r  # repeated_coverage_reward's
+        return step_kernel.Rules(
+            lifetime=cfg.lifetime,
+            max_steps=cfg.max_steps,
+            spawn_every=m,
+            spawn_count=count,
+            arrival_every=cfg.arrival_every,
+            arrivals_per_wave=cfg.arrivals_per_wave,
+            spawn_gap2=f32((cfg.body_radius + cfg.obstacle_radius) ** 2),
+            arrival_gap2=f32((2 * cfg.body_radius) ** 2),
+            cell_area=self.raster.cell_area,
+            disc_area=f32(cfg.disc_area),
+            info_gain_scale=f32(cfg.info_gain_scale),
+            collision_reward=f32(cfg.collision_reward),
+            overlap_agents=cfg.overlap_with == "agents",
+            radius=r,
+            r1=f32(cfg.coverage_r1),
+            r3=f32(cfg.coverage_r3),
+            s2=f32(s2),
+            s3=f32(s3),
+            rising_slope=f32((cfg.coverage_r2 - cfg.coverage_r1) / s2),
+            falling_curve=f32((cfg.coverage_r2 - cfg.coverage_r3) / (s2 - s3) ** 2),
+        )
 
     # ------------------------------------------------------------------ physics
     def _check_action(self, action: torch.Tensor) -> None:
@@ -355,12 +462,30 @@ class ExplorationEnv(EnvBase):
     def _move_compiled(self, action: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """``_action_force``, ``_contact_force``, ``_integrate``, ``_collisions`` and the trail's
         move in one compiled pass; returns (wall_hit, agent_hits, obstacle_hits), [B, N] each.
-        """
-        cfg, f32 = self.config, np.float32
+        The compiled step moves the bodies itself (the same ``kernels._move_env``): this is
+        the physics alone, for the tests that pin it against torch's."""
         b, n = self.num_envs, self.n_agents
         # New tensors, not writes into the old ones, as the torch step makes them.
         self.pos, self.vel, self.trail = self.pos.clone(), self.vel.clone(), self.trail.clone()
         hits = torch.empty(3, b, n)
+        kernels.advance_bodies(
+            self.pos.numpy(),
+            self.vel.numpy(),
+            self.trail.numpy(),
+            self.active.numpy(),
+            *self._compiled_actions(action),
+            self.obstacles.numpy(),
+            self.obstacle_active.numpy(),
+            self._physics(),
+            *hits.numpy(),
+        )
+        return hits[0], hits[1], hits[2]
+
+    def _compiled_actions(self, action: torch.Tensor) -> tuple[np.ndarray, ...]:
+        """The action as the compiled physics takes it: (indices [B, N], moves [K, 2],
+        force [B, N, 2]), the unused ones placeholders."""
+        cfg = self.config
+        b, n = self.num_envs, self.n_agents
         # Broadcast as the torch step would, so that the kernel (which does not check its
         # bounds) reads [B, N] entries; a shape that does not broadcast raises here.
         if cfg.action_type == "discrete":  # the kernel looks the moves up
@@ -368,30 +493,23 @@ class ExplorationEnv(EnvBase):
         else:
             actions, moves = self._no_actions, self._no_moves
             force = self._action_force(action).detach().expand(b, n, 2)
-        kernels.advance_bodies(
-            self.pos.numpy(),
-            self.vel.numpy(),
-            self.trail.numpy(),
-            self.active.numpy(),
-            actions.contiguous().numpy(),
-            moves.numpy(),
-            force.contiguous().numpy(),
-            self.obstacles.numpy(),
-            self.obstacle_active.numpy(),
-            f32(cfg.contact_force),
-            f32(cfg.contact_margin),
-            f32(cfg.contact_cutoff),
-            f32(2 * cfg.body_radius),
-            f32(cfg.body_radius + cfg.obstacle_radius),
-            f32(1.0 - cfg.damping),
-            f32(cfg.mass),
-            f32(cfg.dt),
-            f32(cfg.max_speed),
-            f32(cfg.body_radius),
-            f32(cfg.map_size - cfg.body_radius),
-            *hits.numpy(),
+        return actions.contiguous().numpy(), moves.numpy(), force.contiguous().numpy()
+
+    def _physics(self) -> kernels.Physics:
+        cfg, f32 = self.config, np.float32
+        return kernels.Physics(
+            strength=f32(cfg.contact_force),
+            margin=f32(cfg.contact_margin),
+            cutoff=f32(cfg.contact_cutoff),
+            agent_gap=f32(2 * cfg.body_radius),
+            obstacle_gap=f32(cfg.body_radius + cfg.obstacle_radius),
+            keep=f32(1.0 - cfg.damping),
+            mass=f32(cfg.mass),
+            dt=f32(cfg.dt),
+            max_speed=f32(cfg.max_speed),
+            low=f32(cfg.body_radius),
+            high=f32(cfg.map_size - cfg.body_radius),
         )
-        return hits[0], hits[1], hits[2]
 
     def _agent_overlap(self) -> torch.Tensor:
         """S_inter read as the overlap with the other agents' current discs, [B, N]."""
@@ -441,8 +559,8 @@ class ExplorationEnv(EnvBase):
         dy = self.pos[..., 1, None] - points[:, 1]
         near = dx.square_().add_(dy.square_()) < (2 * cfg.body_radius) ** 2
         occupied = (near & self.active[..., None]).any(1)
-        keys = torch.rand(self.num_envs, 4, generator=self._generator, device=self.device)
-        order = (keys + occupied.float() * 2.0).argsort(-1)  # free points first, shuffled
+        keys = self._arrival_keys()
+        order = (keys + occupied.float() * 2.0).argsort(stable=True)  # free first, shuffled
         free_points = (~occupied).sum(1)
         free_slots = ~self.active & ~departed
         room = torch.minimum(free_points, torch.full_like(free_points, cfg.arrivals_per_wave))
@@ -459,9 +577,8 @@ class ExplorationEnv(EnvBase):
         cfg = self.config
         if count == 0:
             return
-        b, tries, rad = self.num_envs, cfg.obstacle_spawn_tries, cfg.obstacle_radius
-        cand = torch.rand(b, count, tries, 2, generator=self._generator, device=self.device)
-        cand = rad + cand * (cfg.map_size - 2 * rad)
+        b, rad = self.num_envs, cfg.obstacle_radius
+        cand = self._spawn_candidates(count)
         gap2 = (cfg.body_radius + rad) ** 2
         # Squared distances, x and y apart: no [B, c, t, N, 2] temporary and no square root.
         cx, cy = cand[..., 0, None], cand[..., 1, None]  # [B, c, t, 1]
@@ -486,6 +603,17 @@ class ExplorationEnv(EnvBase):
         self.obstacle_active = self.obstacle_active | placed
         # An obstacle's footprint counts as known map (el_rate = explored ∪ obstacles).
         self.raster.stamp(chosen, found, rad)
+
+    def _arrival_keys(self) -> torch.Tensor:
+        """Random keys [B, 4] that shuffle the arrival points."""
+        return torch.rand(self.num_envs, 4, generator=self._generator, device=self.device)
+
+    def _spawn_candidates(self, count: int) -> torch.Tensor:
+        """``obstacle_spawn_tries`` uniform positions [B, count, tries, 2] per new obstacle."""
+        cfg, rad = self.config, self.config.obstacle_radius
+        shape = (self.num_envs, count, cfg.obstacle_spawn_tries, 2)
+        cand = torch.rand(shape, generator=self._generator, device=self.device)
+        return rad + cand * (cfg.map_size - 2 * rad)
 
     def _record_path(self, departed: torch.Tensor | None = None) -> None:
         """Logs this step's discs: the active agents', and those that just left [B, N]."""
@@ -535,8 +663,7 @@ class ExplorationEnv(EnvBase):
         return obs * self.active[..., None]
 
     def _observe_compiled(self) -> torch.Tensor:
-        cfg, raster, f32 = self.config, self.raster, np.float32
-        out = torch.empty(self.num_envs, self.n_agents, cfg.observation_dim)
+        out = torch.empty(self.num_envs, self.n_agents, self.config.observation_dim)
         kernels.observe(
             self.pos.numpy(),
             self.vel.numpy(),
@@ -546,25 +673,31 @@ class ExplorationEnv(EnvBase):
             self.active.numpy(),
             self.obstacles.numpy(),
             self.obstacle_active.numpy(),
-            raster.bit_words(),
+            self.raster.bit_words(),
             self._patch_offsets.numpy(),
-            f32(cfg.map_size),
-            f32(cfg.max_speed),
-            cfg.lifetime,
-            cfg.max_steps,
-            f32(cfg.visual_range),
-            cfg.observed_agents,
-            cfg.observed_obstacles,
-            raster.box[0],
-            raster.box[1],
-            raster.cell_width,
-            raster.cell_height,
-            raster.resolution,
-            raster.pad_rows,
-            raster.row_words,
+            self._view(),
             out.numpy(),
         )
         return out
+
+    def _view(self) -> kernels.View:
+        cfg, raster, f32 = self.config, self.raster, np.float32
+        return kernels.View(
+            scale=f32(cfg.map_size),
+            max_speed=f32(cfg.max_speed),
+            lifetime=cfg.lifetime,
+            max_steps=cfg.max_steps,
+            visual_range=f32(cfg.visual_range),
+            k_agents=cfg.observed_agents,
+            k_obstacles=cfg.observed_obstacles,
+            x0=f32(raster.box[0]),
+            y0=f32(raster.box[1]),
+            cell_width=f32(raster.cell_width),
+            cell_height=f32(raster.cell_height),
+            g=raster.resolution,
+            pad=raster.pad_rows,
+            row_words=raster.row_words,
+        )
 
     def _nearest(
         self, rel: torch.Tensor, valid: torch.Tensor, k: int, extra: torch.Tensor | None = None
@@ -597,12 +730,13 @@ class ExplorationEnv(EnvBase):
         team_gain: torch.Tensor,
         info_gain: torch.Tensor,
         reward: torch.Tensor | None,
+        observation: torch.Tensor | None = None,
     ) -> TensorDict:
         b, n = self.num_envs, self.n_agents
         truncated = (self.step_count >= self.config.max_steps)[:, None]
         terminated = torch.zeros_like(truncated)
         agents = {
-            "observation": self._observe(),
+            "observation": self._observe() if observation is None else observation,
             "mask": self.active.clone(),
             "id": self.agent_id.clone(),
             "departed": departed,

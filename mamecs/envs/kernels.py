@@ -14,6 +14,12 @@ code that stays the reference, and the code used on other devices;
   ``_collisions`` and ``_advance``'s move of the trail;
 * ``observe`` <-> ``ExplorationEnv._observe``.
 
+A step runs none of these: ``step_kernel.step_envs`` takes each environment through the
+whole step with their per-environment parts (``_move_env``, ``_stamp_env``,
+``_observe_env``). ``stamp_discs`` and ``observe`` still serve the reset and the raster's
+own stamps; ``advance_bodies``, the physics alone, is there so that the tests can pin it
+against torch's without the rest of a step.
+
 The compiled raster keeps one bit per cell (``CoverageRaster``'s compiled layout), the torch
 one a byte; the arithmetic follows the torch code's order and precision (float64 for the
 raster's inside test, float32 for the bodies), so the covered cells agree exactly. Physics
@@ -226,16 +232,68 @@ def _prefetch_discs(env, centers, active, grid):
                     _prefetch(env, r * grid.row_words + word)
 
 
+class StampScratch(NamedTuple):
+    """One chunk of environments' scratch for ``_stamp_env``: zero bitmaps and counts, left
+    zero by every stamp, and the list of claims of the environment in hand."""
+
+    claimed: np.ndarray  # [words] uint64: this call's fresh cells of the environment
+    again: np.ndarray  # [words] uint64: those claimed more than once
+    claims: np.ndarray  # [words * 64] uint16: claims per cell, for the 1/k shares
+    claim_disc: np.ndarray  # [n * n_rows * width] int64: every (disc, word, fresh bits)
+    claim_word: np.ndarray
+    claim_bits: np.ndarray  # uint64
+    run_lo: np.ndarray  # [n_rows] int64: a disc's runs, one per candidate row
+    run_hi: np.ndarray
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _stamp_scratch(chunk, scratch, claims, n, grid):
+    """Chunk ``chunk``'s ``StampScratch`` for ``n`` discs per environment, from the caller's
+    zero ``scratch`` [chunks, 2 * words] and ``claims`` [chunks, words * 64]."""
+    words = scratch.shape[1] // 2
+    width = (int(2.0 * math.sqrt(grid.r2) * grid.inv_cw) + 3) // 64 + 2  # words a run touches
+    size = n * grid.n_rows * width
+    return StampScratch(
+        scratch[chunk, :words],
+        scratch[chunk, words:],
+        claims[chunk],
+        np.empty(size, np.int64),
+        np.empty(size, np.int64),
+        np.empty(size, np.uint64),
+        np.empty(grid.n_rows, np.int64),
+        np.empty(grid.n_rows, np.int64),
+    )
+
+
 @njit(parallel=True, boundscheck=False, cache=True)
 def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scratch, claims):
     """``CoverageRaster.stamp`` on the compiled raster ``bits`` [B, words] uint64 (a bit per
     cell); writes the cells each disc [B, N] covers first (a cell claimed by k discs counts
-    1/k to each) and had seen.
+    1/k to each) and had seen, and adds the fresh cells to ``covered`` [B].
 
     ``grid``: the raster's constants for this radius (``RasterGrid``). ``scratch``
     [STAMP_CHUNKS, 2 * words] uint64 and ``claims`` [STAMP_CHUNKS, words * 64] uint16 are
     zero and left zero: one row per chunk of environments, kept by the caller so that no
     call zeroes megabytes.
+    """
+    b, n = active.shape
+    chunks = min(b, STAMP_CHUNKS)
+    for chunk in prange(chunks):
+        work = _stamp_scratch(chunk, scratch, claims, n, grid)
+        last = (chunk + 1) * b // chunks - 1
+        for e in range(chunk * b // chunks, last + 1):
+            if e < last:
+                _prefetch_discs(bits[e + 1], centers[e + 1], active[e + 1], grid)
+            covered[e] += _stamp_env(
+                bits[e], centers[e], active[e], grid, new_cells[e], seen_cells[e], work
+            )
+
+
+@njit(boundscheck=False, cache=True)
+def _stamp_env(env, centers, active, grid, new_cells, seen_cells, work):
+    """``stamp_discs`` for one environment: its raster ``env`` [words], discs ``centers``
+    [N, 2] where ``active`` [N], into ``new_cells`` and ``seen_cells`` [N]; returns how many
+    cells it covered first.
 
     Each disc row is one run of cells, a word or two of the raster. The discs' fresh
     cells (inside and not covered before this call) are gathered in a scratch bitmap and
@@ -243,77 +301,85 @@ def stamp_discs(bits, covered, centers, active, grid, new_cells, seen_cells, scr
     call, as the torch stamp does. A second bitmap marks the cells claimed twice or more;
     only those are counted, cell by cell, from the list of claims, for their 1/k shares.
     """
-    b, n = active.shape
     n_rows, row_words = grid.n_rows, grid.row_words
-    chunks = min(b, STAMP_CHUNKS)
-    width = (int(2.0 * math.sqrt(grid.r2) * grid.inv_cw) + 3) // 64 + 2  # words a run touches
-    for chunk in prange(chunks):
-        words = bits.shape[1]
-        claimed = scratch[chunk, :words]  # this call's fresh cells of the environment
-        again = scratch[chunk, words:]  # those claimed more than once
-        # Every (disc, word, fresh bits) of the environment: for the shares, and the words
-        # to add into the raster.
-        claim_disc = np.empty(n * n_rows * width, np.int64)
-        claim_word = np.empty(n * n_rows * width, np.int64)
-        claim_bits = np.empty(n * n_rows * width, np.uint64)
-        run_lo = np.empty(n_rows, np.int64)
-        run_hi = np.empty(n_rows, np.int64)
-        last = (chunk + 1) * b // chunks - 1
-        for e in range(chunk * b // chunks, last + 1):
-            if e < last:
-                _prefetch_discs(bits[e + 1], centers[e + 1], active[e + 1], grid)
-            env = bits[e]
-            n_claims = 0
-            shared = False
-            for d in range(n):
-                new_cells[e, d] = 0.0
-                seen_cells[e, d] = 0.0
-                x, y = np.float64(centers[e, d, 0]), np.float64(centers[e, d, 1])
-                first, column = _first_row(x, y, grid)
-                if not active[e, d] or first < 0:
+    claimed, again = work.claimed, work.again
+    claim_disc, claim_word, claim_bits = work.claim_disc, work.claim_word, work.claim_bits
+    run_lo, run_hi = work.run_lo, work.run_hi
+    n_claims = 0
+    shared = False
+    for d in range(active.shape[0]):
+        new_cells[d] = 0.0
+        seen_cells[d] = 0.0
+        x, y = np.float64(centers[d, 0]), np.float64(centers[d, 1])
+        first, column = _first_row(x, y, grid)
+        if not active[d] or first < 0:
+            continue
+        inside = 0
+        fresh = np.uint64(0)
+        _disc_runs(x, y, first, column, grid, run_lo, run_hi)
+        for k in range(n_rows):
+            lo, hi = run_lo[k], run_hi[k]
+            if hi < lo:
+                continue
+            inside += hi - lo + 1
+            for w in range(lo >> 6, (hi >> 6) + 1):
+                i = (first + k) * row_words + w
+                new = _bits(max(lo - 64 * w, 0), min(hi - 64 * w, 63)) & ~env[i]
+                if new == 0:
                     continue
-                inside = 0
-                fresh = np.uint64(0)
-                _disc_runs(x, y, first, column, grid, run_lo, run_hi)
-                for k in range(n_rows):
-                    lo, hi = run_lo[k], run_hi[k]
-                    if hi < lo:
-                        continue
-                    inside += hi - lo + 1
-                    for w in range(lo >> 6, (hi >> 6) + 1):
-                        i = (first + k) * row_words + w
-                        new = _bits(max(lo - 64 * w, 0), min(hi - 64 * w, 63)) & ~env[i]
-                        if new == 0:
-                            continue
-                        seen = claimed[i]
-                        if new & seen:
-                            again[i] |= new & seen
-                            shared = True
-                        claimed[i] = seen | new
-                        fresh += _popcount(new)
-                        claim_disc[n_claims], claim_word[n_claims] = d, i
-                        claim_bits[n_claims] = new
-                        n_claims += 1
-                new_cells[e, d] = np.float64(fresh)
-                seen_cells[e, d] = np.float64(inside) - np.float64(fresh)
-            if shared:
-                _share_claims(
-                    claim_disc[:n_claims],
-                    claim_word[:n_claims],
-                    claim_bits[:n_claims],
-                    again,
-                    claims[chunk],
-                    new_cells[e],
-                )
-            total = np.uint64(0)
-            for c in range(n_claims):
-                i = claim_word[c]
-                fresh = claimed[i]  # 0 once this word is added, for its later claims
-                total += _popcount(fresh)
-                env[i] |= fresh
-                claimed[i] = 0
-                again[i] = 0
-            covered[e] += np.int64(total)
+                seen = claimed[i]
+                if new & seen:
+                    again[i] |= new & seen
+                    shared = True
+                claimed[i] = seen | new
+                fresh += _popcount(new)
+                claim_disc[n_claims], claim_word[n_claims] = d, i
+                claim_bits[n_claims] = new
+                n_claims += 1
+        new_cells[d] = np.float64(fresh)
+        seen_cells[d] = np.float64(inside) - np.float64(fresh)
+    if shared:
+        _share_claims(
+            claim_disc[:n_claims],
+            claim_word[:n_claims],
+            claim_bits[:n_claims],
+            again,
+            work.claims,
+            new_cells,
+        )
+    total = np.uint64(0)
+    for c in range(n_claims):
+        i = claim_word[c]
+        fresh = claimed[i]  # 0 once this word is added, for its later claims
+        total += _popcount(fresh)
+        env[i] |= fresh
+        claimed[i] = 0
+        again[i] = 0
+    return np.int64(total)
+
+
+@njit(boundscheck=False, cache=True)
+def _cover_discs(env, centers, count, grid, run_lo, run_hi):
+    """Covers the first ``count`` discs of ``centers`` [M, 2] in one environment's raster
+    ``env``, without the stamp's shares (nobody is credited); returns the cells covered
+    first. ``run_lo`` and ``run_hi`` [grid.n_rows] are scratch."""
+    total = 0
+    for d in range(count):
+        x, y = np.float64(centers[d, 0]), np.float64(centers[d, 1])
+        first, column = _first_row(x, y, grid)
+        if first < 0:
+            continue
+        _disc_runs(x, y, first, column, grid, run_lo, run_hi)
+        for k in range(grid.n_rows):
+            lo, hi = run_lo[k], run_hi[k]
+            if hi < lo:
+                continue
+            for w in range(lo >> 6, (hi >> 6) + 1):
+                i = (first + k) * grid.row_words + w
+                new = _bits(max(lo - 64 * w, 0), min(hi - 64 * w, 63)) & ~env[i]
+                total += _popcount(new)
+                env[i] |= new
+    return np.int64(total)
 
 
 @njit(inline="always", boundscheck=False, cache=True)
@@ -452,6 +518,23 @@ def _touching(x, y, bodies, present, skip, gap):
     return np.float32(count)
 
 
+class Physics(NamedTuple):
+    """The physics' constants, each a float32 rounded from the float64 value that torch
+    would round (``ExplorationEnv._physics``)."""
+
+    strength: np.float32  # the contact force; 0 turns contacts off
+    margin: np.float32
+    cutoff: np.float32  # in margins beyond touching
+    agent_gap: np.float32  # bodies touch at these distances
+    obstacle_gap: np.float32
+    keep: np.float32  # 1 - damping
+    mass: np.float32
+    dt: np.float32
+    max_speed: np.float32
+    low: np.float32  # the walls
+    high: np.float32
+
+
 @njit(parallel=True, boundscheck=False, cache=True)
 def advance_bodies(
     pos,
@@ -463,23 +546,13 @@ def advance_bodies(
     action_force,
     obstacles,
     obstacle_active,
-    strength,
-    margin,
-    cutoff,
-    agent_gap,
-    obstacle_gap,
-    keep,
-    mass,
-    dt,
-    max_speed,
-    low,
-    high,
+    physics,
     wall_hit,
     agent_hits,
     obstacle_hits,
 ):
     """``ExplorationEnv``'s physics in place on ``pos``, ``vel`` [B, N, 2] float32: contact
-    forces (when ``strength`` > 0; zero past ``cutoff`` margins beyond touching),
+    forces (when ``physics.strength`` > 0; zero past ``cutoff`` margins beyond touching),
     integration with the speed cap and walls, then the collision counts [B, N] at the new
     positions (as ``_contact_force``, ``_integrate`` and ``_collisions``). ``trail``
     [B, N, k, 2] moves up one place and takes each slot's position from before the move,
@@ -488,72 +561,108 @@ def advance_bodies(
     The actions' force: discrete ``actions`` [B, N] index the rows of ``moves`` [K, 2] (the
     directions times the force scale; an index out of range is clamped, as in
     ``_action_force``), or with ``moves`` empty, ``action_force`` [B, N, 2] holds it.
-
-    Every constant is a float32, rounded from the float64 value that torch would round: the
-    bodies touch at ``agent_gap`` / ``obstacle_gap``, ``keep`` is 1 - damping, and the walls
-    are at ``low`` and ``high``.
     """
-    b, n = active.shape
-    f32 = np.float32
-    length, n_moves = trail.shape[2], moves.shape[0]
-    for e in prange(b):
+    n = active.shape[1]
+    for e in prange(active.shape[0]):
+        force = np.zeros((n, 2), np.float32)
+        _move_env(
+            e,
+            pos,
+            vel,
+            trail,
+            active,
+            actions,
+            moves,
+            action_force,
+            obstacles,
+            obstacle_active,
+            physics,
+            wall_hit[e],
+            agent_hits[e],
+            obstacle_hits[e],
+            force,
+        )
+
+
+@njit(boundscheck=False, cache=True)
+def _move_env(
+    e,
+    pos,
+    vel,
+    trail,
+    active,
+    actions,
+    moves,
+    action_force,
+    obstacles,
+    obstacle_active,
+    physics,
+    wall_hit,
+    agent_hits,
+    obstacle_hits,
+    force,
+):
+    """``advance_bodies`` for environment ``e`` (the inputs whole, the hit counts [N] its
+    own); ``force`` [N, 2] float32 is scratch."""
+    f32, ph = np.float32, physics
+    n, length, n_moves = active.shape[1], trail.shape[2], moves.shape[0]
+    for i in range(n):
+        for t in range(length - 1):
+            trail[e, i, t, 0], trail[e, i, t, 1] = trail[e, i, t + 1, 0], trail[e, i, t + 1, 1]
+        trail[e, i, length - 1, 0], trail[e, i, length - 1, 1] = pos[e, i, 0], pos[e, i, 1]
+    force[:] = 0.0
+    if ph.strength > 0:
         for i in range(n):
-            for t in range(length - 1):
-                trail[e, i, t, 0], trail[e, i, t, 1] = trail[e, i, t + 1, 0], trail[e, i, t + 1, 1]
-            trail[e, i, length - 1, 0], trail[e, i, length - 1, 1] = pos[e, i, 0], pos[e, i, 1]
-        fx = np.zeros(n, np.float32)
-        fy = np.zeros(n, np.float32)
-        if strength > 0:
-            for i in range(n):
-                if active[e, i]:
-                    x, y = pos[e, i, 0], pos[e, i, 1]
-                    sx, sy = _pushes(
-                        x, y, pos[e], active[e], i, agent_gap, strength, margin, cutoff
-                    )
-                    ox, oy = _pushes(
-                        x,
-                        y,
-                        obstacles[e],
-                        obstacle_active[e],
-                        -1,
-                        obstacle_gap,
-                        strength,
-                        margin,
-                        cutoff,
-                    )
-                    fx[i], fy[i] = sx + ox, sy + oy
-        for i in range(n):
-            wall_hit[e, i] = 0.0
-            if not active[e, i]:
-                vel[e, i, 0] = 0.0
-                vel[e, i, 1] = 0.0
-                continue
-            if n_moves > 0:
-                move = min(max(actions[e, i], 0), n_moves - 1)
-                ax, ay = moves[move, 0], moves[move, 1]
-            else:
-                ax, ay = action_force[e, i, 0], action_force[e, i, 1]
-            vx = vel[e, i, 0] * keep + (ax + fx[i]) / mass * dt
-            vy = vel[e, i, 1] * keep + (ay + fy[i]) / mass * dt
-            speed = f32(math.sqrt(np.float64(vx) * vx + np.float64(vy) * vy))
-            cap = max_speed / max(speed, max_speed)
-            vx, vy = vx * cap, vy * cap
-            mx, my = pos[e, i, 0] + vx * dt, pos[e, i, 1] + vy * dt
-            out_x, out_y = (mx <= low) or (mx >= high), (my <= low) or (my >= high)
-            pos[e, i, 0] = min(max(mx, low), high)
-            pos[e, i, 1] = min(max(my, low), high)
-            vel[e, i, 0] = f32(0.0) if out_x else vx
-            vel[e, i, 1] = f32(0.0) if out_y else vy
-            wall_hit[e, i] = 1.0 if (out_x or out_y) else 0.0
-        for i in range(n):
-            agent_hits[e, i] = 0.0
-            obstacle_hits[e, i] = 0.0
             if active[e, i]:
                 x, y = pos[e, i, 0], pos[e, i, 1]
-                agent_hits[e, i] = _touching(x, y, pos[e], active[e], i, agent_gap)
-                obstacle_hits[e, i] = _touching(
-                    x, y, obstacles[e], obstacle_active[e], -1, obstacle_gap
+                sx, sy = _pushes(
+                    x, y, pos[e], active[e], i, ph.agent_gap, ph.strength, ph.margin, ph.cutoff
                 )
+                ox, oy = _pushes(
+                    x,
+                    y,
+                    obstacles[e],
+                    obstacle_active[e],
+                    -1,
+                    ph.obstacle_gap,
+                    ph.strength,
+                    ph.margin,
+                    ph.cutoff,
+                )
+                force[i, 0], force[i, 1] = sx + ox, sy + oy
+    for i in range(n):
+        wall_hit[i] = 0.0
+        if not active[e, i]:
+            vel[e, i, 0] = 0.0
+            vel[e, i, 1] = 0.0
+            continue
+        if n_moves > 0:
+            move = min(max(actions[e, i], 0), n_moves - 1)
+            ax, ay = moves[move, 0], moves[move, 1]
+        else:
+            ax, ay = action_force[e, i, 0], action_force[e, i, 1]
+        vx = vel[e, i, 0] * ph.keep + (ax + force[i, 0]) / ph.mass * ph.dt
+        vy = vel[e, i, 1] * ph.keep + (ay + force[i, 1]) / ph.mass * ph.dt
+        speed = f32(math.sqrt(np.float64(vx) * vx + np.float64(vy) * vy))
+        cap = ph.max_speed / max(speed, ph.max_speed)
+        vx, vy = vx * cap, vy * cap
+        mx, my = pos[e, i, 0] + vx * ph.dt, pos[e, i, 1] + vy * ph.dt
+        low, high = ph.low, ph.high
+        out_x, out_y = (mx <= low) or (mx >= high), (my <= low) or (my >= high)
+        pos[e, i, 0] = min(max(mx, low), high)
+        pos[e, i, 1] = min(max(my, low), high)
+        vel[e, i, 0] = f32(0.0) if out_x else vx
+        vel[e, i, 1] = f32(0.0) if out_y else vy
+        wall_hit[i] = 1.0 if (out_x or out_y) else 0.0
+    for i in range(n):
+        agent_hits[i] = 0.0
+        obstacle_hits[i] = 0.0
+        if active[e, i]:
+            x, y = pos[e, i, 0], pos[e, i, 1]
+            agent_hits[i] = _touching(x, y, pos[e], active[e], i, ph.agent_gap)
+            obstacle_hits[i] = _touching(
+                x, y, obstacles[e], obstacle_active[e], -1, ph.obstacle_gap
+            )
 
 
 @njit(inline="always", boundscheck=False, cache=True)
@@ -578,8 +687,111 @@ def _keep_nearest(d, j, kept, k, order, dists):
     return kept
 
 
+class View(NamedTuple):
+    """What an agent observes, and of which raster (``ExplorationEnv._view``)."""
+
+    scale: np.float32  # the map size
+    max_speed: np.float32
+    lifetime: int
+    max_steps: int
+    visual_range: np.float32
+    k_agents: int
+    k_obstacles: int
+    x0: np.float32  # the raster's origin and cell sizes, in float32 as known_around's
+    y0: np.float32
+    cell_width: np.float32
+    cell_height: np.float32
+    g: int
+    pad: int
+    row_words: int
+
+
+class ObserveScratch(NamedTuple):
+    """One chunk of environments' scratch for ``_observe_env``."""
+
+    members: np.ndarray  # [N] int64: the environment's active agents, in slot order
+    pair: np.ndarray  # [N, N] float32: their distances, indexed by rank in members
+    present: np.ndarray  # [O] int64: its active obstacles, in slot order
+    # The agents or obstacles in range of one agent (one spare place: each candidate is
+    # written before it is counted).
+    near_j: np.ndarray
+    near_d: np.ndarray
+    order: np.ndarray  # the nearest k so far
+    dists: np.ndarray
+    cols: np.ndarray  # [P] int64: the patch's columns
+    patch: np.ndarray  # [P * P] uint8
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _observe_scratch(n, n_obstacles, view, p):
+    k = max(view.k_agents, view.k_obstacles, 1)
+    return ObserveScratch(
+        np.empty(n, np.int64),
+        np.empty((n, n), np.float32),
+        np.empty(n_obstacles, np.int64),
+        np.empty(max(n, n_obstacles) + 1, np.int64),
+        np.empty(max(n, n_obstacles) + 1, np.float32),
+        np.empty(k, np.int64),
+        np.empty(k, np.float32),
+        np.empty(p, np.int64),
+        np.empty(p * p, np.uint8),
+    )
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _prefetch_patches(env, pos, active, offsets, view):
+    """Prefetches the raster lines of ``env`` under the patches of the ``active`` agents."""
+    for i in range(active.shape[0]):
+        if active[i]:
+            _prefetch_patch(
+                env,
+                pos[i, 1],
+                offsets,
+                view.y0,
+                view.cell_height,
+                view.g,
+                view.pad,
+                view.row_words,
+            )
+
+
 @njit(parallel=True, boundscheck=False, cache=True)
 def observe(
+    pos, vel, age, step_count, trail, active, obstacles, obstacle_active, bits, offsets, view, out
+):
+    """``ExplorationEnv._observe`` into ``out`` [B, N, D] float32: own state, trail, the k
+    nearest agents and obstacles in range, the known-map patch; zeros for empty slots.
+    ``view``: a ``View``. The scratch lives per chunk of environments (``OBSERVE_CHUNKS``),
+    not per environment."""
+    b, n = active.shape
+    chunks = min(b, OBSERVE_CHUNKS)
+    for chunk in prange(chunks):
+        work = _observe_scratch(n, obstacles.shape[1], view, offsets.shape[0])
+        last = (chunk + 1) * b // chunks - 1
+        for e in range(chunk * b // chunks, last + 1):
+            if e < last:
+                _prefetch_patches(bits[e + 1], pos[e + 1], active[e + 1], offsets, view)
+            _observe_env(
+                e,
+                pos,
+                vel,
+                age,
+                step_count,
+                trail,
+                active,
+                obstacles,
+                obstacle_active,
+                bits[e],
+                offsets,
+                view,
+                out[e],
+                work,
+            )
+
+
+@njit(inline="always", boundscheck=False, cache=True)
+def _observe_env(
+    e,
     pos,
     vel,
     age,
@@ -588,131 +800,110 @@ def observe(
     active,
     obstacles,
     obstacle_active,
-    bits,
+    env,
     offsets,
-    scale,
-    max_speed,
-    lifetime,
-    max_steps,
-    visual_range,
-    k_agents,
-    k_obstacles,
-    xmin,
-    ymin,
-    cw,
-    ch,
-    g,
-    pad,
-    row_words,
+    view,
     out,
+    work,
 ):
-    """``ExplorationEnv._observe`` into ``out`` [B, N, D] float32: own state, trail, the k
-    nearest agents and obstacles in range, the known-map patch; zeros for empty slots.
-
-    Per environment, its active agents and obstacles are listed once and the distance of
-    each pair of active agents is computed once, for both of its agents. The scratch lives
-    per chunk of environments (``OBSERVE_CHUNKS``), not per environment.
-    """
-    b, n = active.shape
-    f32 = np.float32
-    x0, y0, fcw, fch = f32(xmin), f32(ymin), f32(cw), f32(ch)
-    n_obstacles, length, p = obstacles.shape[1], trail.shape[2], offsets.shape[0]
-    patch_cells = p * p
-    chunks = min(b, OBSERVE_CHUNKS)
-    for chunk in prange(chunks):
-        members = np.empty(n, np.int64)  # the environment's active agents, in slot order
-        pair = np.empty((n, n), np.float32)  # their distances, indexed by rank in members
-        present = np.empty(n_obstacles, np.int64)  # its active obstacles, in slot order
-        # The agents or obstacles in range of one agent (one spare place: each candidate is
-        # written before it is counted).
-        near_j = np.empty(max(n, n_obstacles) + 1, np.int64)
-        near_d = np.empty(max(n, n_obstacles) + 1, np.float32)
-        order = np.empty(max(k_agents, k_obstacles, 1), np.int64)
-        dists = np.empty(max(k_agents, k_obstacles, 1), np.float32)
-        cols = np.empty(p, np.int64)
-        patch = np.empty(patch_cells, np.uint8)
-        last = (chunk + 1) * b // chunks - 1
-        for e in range(chunk * b // chunks, last + 1):
-            if e < last:
-                for i in range(n):
-                    if active[e + 1, i]:
-                        _prefetch_patch(
-                            bits[e + 1], pos[e + 1, i, 1], offsets, y0, fch, g, pad, row_words
-                        )
-            m = 0
-            for j in range(n):
-                if active[e, j]:
-                    members[m] = j
-                    m += 1
-            for a in range(m):
-                i = members[a]
-                for c in range(a + 1, m):
-                    j = members[c]
-                    # The offset j - i negated is i - j exactly: one distance serves both.
-                    d = _distance(pos[e, j, 0] - pos[e, i, 0], pos[e, j, 1] - pos[e, i, 1])
-                    pair[a, c], pair[c, a] = d, d
-            n_present = 0
-            for j in range(n_obstacles):
-                if obstacle_active[e, j]:
-                    present[n_present] = j
-                    n_present += 1
-            env = bits[e]
-            rank = -1
-            for i in range(n):
-                row = out[e, i]
-                if not active[e, i]:
-                    row[:] = 0.0
-                    continue
-                rank += 1
-                px, py = pos[e, i, 0], pos[e, i, 1]
-                row[0], row[1] = px / scale, py / scale
-                row[2], row[3] = vel[e, i, 0] / max_speed, vel[e, i, 1] / max_speed
-                row[4] = f32(lifetime - age[e, i]) / f32(lifetime)
-                row[5] = f32(max_steps - step_count[e]) / f32(max_steps)
-                at = 6
-                for t in range(length):
-                    row[at] = (trail[e, i, t, 0] - px) / scale
-                    row[at + 1] = (trail[e, i, t, 1] - py) / scale
-                    at += 2
-                # The candidates in range are gathered first without a branch (one that
-                # would often be mispredicted), then offered to the nearest-k list.
-                kept = 0
-                n_near = 0
-                for c in range(m if k_agents > 0 else 0):
-                    d = pair[rank, c]
-                    near_j[n_near], near_d[n_near] = members[c], d
-                    n_near += (c != rank) & (d <= visual_range)
-                for c in range(n_near):
-                    kept = _keep_nearest(near_d[c], near_j[c], kept, k_agents, order, dists)
-                for slot in range(k_agents):
-                    if slot < kept:
-                        j = order[slot]
-                        row[at] = (pos[e, j, 0] - px) / visual_range
-                        row[at + 1] = (pos[e, j, 1] - py) / visual_range
-                        row[at + 2] = (vel[e, j, 0] - vel[e, i, 0]) / max_speed
-                        row[at + 3] = (vel[e, j, 1] - vel[e, i, 1]) / max_speed
-                        row[at + 4] = 1.0
-                    else:
-                        row[at : at + 5] = 0.0
-                    at += 5
-                kept = 0
-                n_near = 0
-                for c in range(n_present if k_obstacles > 0 else 0):
-                    j = present[c]
-                    d = _distance(obstacles[e, j, 0] - px, obstacles[e, j, 1] - py)
-                    near_j[n_near], near_d[n_near] = j, d
-                    n_near += d <= visual_range
-                for c in range(n_near):
-                    kept = _keep_nearest(near_d[c], near_j[c], kept, k_obstacles, order, dists)
-                for slot in range(k_obstacles):
-                    if slot < kept:
-                        j = order[slot]
-                        row[at] = (obstacles[e, j, 0] - px) / visual_range
-                        row[at + 1] = (obstacles[e, j, 1] - py) / visual_range
-                        row[at + 2] = 1.0
-                    else:
-                        row[at : at + 3] = 0.0
-                    at += 3
-                _patch(env, px, py, offsets, x0, y0, fcw, fch, g, pad, row_words, cols, patch, 0)
-                for c in range(patch_cells):
-                    row[at + c] = patch[c]
+    """``observe`` for environment ``e`` (the state whole, its raster ``env`` and its rows
+    ``out`` [N, D]). Its active agents and obstacles are listed once and the distance of
+    each pair of active agents is computed once, for both of its agents."""
+    f32, v = np.float32, view
+    n, n_obstacles, length = active.shape[1], obstacles.shape[1], trail.shape[2]
+    scale, max_speed, visual_range = v.scale, v.max_speed, v.visual_range
+    k_agents, k_obstacles = v.k_agents, v.k_obstacles
+    members, pair, present = work.members, work.pair, work.present
+    near_j, near_d, order, dists = work.near_j, work.near_d, work.order, work.dists
+    patch_cells = work.patch.shape[0]
+    m = 0
+    for j in range(n):
+        if active[e, j]:
+            members[m] = j
+            m += 1
+    for a in range(m):
+        i = members[a]
+        for c in range(a + 1, m):
+            j = members[c]
+            # The offset j - i negated is i - j exactly: one distance serves both.
+            d = _distance(pos[e, j, 0] - pos[e, i, 0], pos[e, j, 1] - pos[e, i, 1])
+            pair[a, c], pair[c, a] = d, d
+    n_present = 0
+    for j in range(n_obstacles):
+        if obstacle_active[e, j]:
+            present[n_present] = j
+            n_present += 1
+    rank = -1
+    for i in range(n):
+        row = out[i]
+        if not active[e, i]:
+            row[:] = 0.0
+            continue
+        rank += 1
+        px, py = pos[e, i, 0], pos[e, i, 1]
+        row[0], row[1] = px / scale, py / scale
+        row[2], row[3] = vel[e, i, 0] / max_speed, vel[e, i, 1] / max_speed
+        row[4] = f32(v.lifetime - age[e, i]) / f32(v.lifetime)
+        row[5] = f32(v.max_steps - step_count[e]) / f32(v.max_steps)
+        at = 6
+        for t in range(length):
+            row[at] = (trail[e, i, t, 0] - px) / scale
+            row[at + 1] = (trail[e, i, t, 1] - py) / scale
+            at += 2
+        # The candidates in range are gathered first without a branch (one that would
+        # often be mispredicted), then offered to the nearest-k list.
+        kept = 0
+        n_near = 0
+        for c in range(m if k_agents > 0 else 0):
+            d = pair[rank, c]
+            near_j[n_near], near_d[n_near] = members[c], d
+            n_near += (c != rank) & (d <= visual_range)
+        for c in range(n_near):
+            kept = _keep_nearest(near_d[c], near_j[c], kept, k_agents, order, dists)
+        for slot in range(k_agents):
+            if slot < kept:
+                j = order[slot]
+                row[at] = (pos[e, j, 0] - px) / visual_range
+                row[at + 1] = (pos[e, j, 1] - py) / visual_range
+                row[at + 2] = (vel[e, j, 0] - vel[e, i, 0]) / max_speed
+                row[at + 3] = (vel[e, j, 1] - vel[e, i, 1]) / max_speed
+                row[at + 4] = 1.0
+            else:
+                row[at : at + 5] = 0.0
+            at += 5
+        kept = 0
+        n_near = 0
+        for c in range(n_present if k_obstacles > 0 else 0):
+            j = present[c]
+            d = _distance(obstacles[e, j, 0] - px, obstacles[e, j, 1] - py)
+            near_j[n_near], near_d[n_near] = j, d
+            n_near += d <= visual_range
+        for c in range(n_near):
+            kept = _keep_nearest(near_d[c], near_j[c], kept, k_obstacles, order, dists)
+        for slot in range(k_obstacles):
+            if slot < kept:
+                j = order[slot]
+                row[at] = (obstacles[e, j, 0] - px) / visual_range
+                row[at + 1] = (obstacles[e, j, 1] - py) / visual_range
+                row[at + 2] = 1.0
+            else:
+                row[at : at + 3] = 0.0
+            at += 3
+        _patch(
+            env,
+            px,
+            py,
+            offsets,
+            v.x0,
+            v.y0,
+            v.cell_width,
+            v.cell_height,
+            v.g,
+            v.pad,
+            v.row_words,
+            work.cols,
+            work.patch,
+            0,
+        )
+        for c in range(patch_cells):
+            row[at + c] = work.patch[c]

@@ -154,12 +154,12 @@ class ExplorationParallelEnv(ParallelEnv[str, np.ndarray, Any]):
         # The core's state is read directly, without its output tensordict: that wrapping
         # costs a good part of a one-env step.
         core = self._env
-        departed, new_area, _, reward = core._advance(self._action_tensor(actions))
-        obs, mask, ids = self._read_agents()
-        departed = departed[0, :, 0].cpu().numpy()  # [N]
-        reward = reward[0].cpu().numpy()  # [N]
+        step = core._advance(self._action_tensor(actions))
+        obs, mask, ids = self._read_agents(step.observation)
+        departed = step.departed[0, :, 0].cpu().numpy()  # [N]
+        reward = step.reward[0].cpu().numpy()  # [N]
         truncated = bool(core.step_count[0] >= self.config.max_steps)
-        metrics = self._metrics(new_area=new_area[0])
+        metrics = self._metrics(new_area=step.team_gain[0])
         zero_obs = np.zeros(self.config.observation_dim, np.float32)
 
         observations: dict[str, np.ndarray] = {}
@@ -231,10 +231,15 @@ class ExplorationParallelEnv(ParallelEnv[str, np.ndarray, Any]):
         """Sort key: PettingZoo's ``agents`` list in arrival order."""
         return int(name[len(AGENT_PREFIX) :])
 
-    def _read_agents(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The only env's observations [N, D] float32, mask [N] bool and ids [N] int64."""
+    def _read_agents(
+        self, observation: torch.Tensor | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The only env's observations [N, D] float32 (``observation`` [1, N, D] where the
+        step computed them), mask [N] bool and ids [N] int64."""
         core = self._env
-        obs = core._observe()[0].detach().to("cpu", torch.float32).numpy()
+        if observation is None:
+            observation = core._observe()
+        obs = observation[0].detach().to("cpu", torch.float32).numpy()
         # Copies: on the CPU .numpy() would share memory with the core's state.
         return obs, core.active[0].cpu().numpy().copy(), core.agent_id[0].cpu().numpy().copy()
 

@@ -203,6 +203,10 @@ TWINS = {
     "ties": ExplorationConfig.explore4(visual_range=2.0, observed_agents=6, observed_obstacles=9),
     "agents-overlap": ExplorationConfig.explore16(overlap_with="agents", raster_resolution=64),
     "short-trail": ExplorationConfig.explore4(trajectory_length=1, observed_agents=0),
+    # Departures, an obstacle every 5 steps and continuous actions.
+    "life-cycle": ExplorationConfig.explore16(
+        lifetime=9, progress=1.0, action_type="continuous", raster_resolution=64
+    ),
 }
 
 
@@ -215,17 +219,27 @@ def test_one_step_from_the_same_state_gives_the_same_outputs(config):
     td = reference.reset()
     # At reset the corners are symmetric: equal distances, nearest-first ties.
     assert torch.equal(twin.reset()["agents", "observation"], td["agents", "observation"])
+    departures = 0
     for _ in range(24):
         twin = copy.deepcopy(reference)
         twin.backend = "numba"
         twin.raster.set_backend("numba")
-        td["agents", "action"] = torch.randint(
-            0, config.n_actions, (8, reference.n_agents), generator=gen
-        )
+        if config.action_type == "discrete":
+            action = torch.randint(0, config.n_actions, (8, reference.n_agents), generator=gen)
+        else:
+            action = torch.rand(8, reference.n_agents, 2, generator=gen) * 2 - 1
+        td["agents", "action"] = action
         out, out_twin = reference.step(td.clone())["next"], twin.step(td.clone())["next"]
         assert torch.equal(twin.raster.covered_grid(), reference.raster.covered_grid())
         for key in ("collisions", "obstacle_collisions", ("agents", "mask")):
             assert torch.equal(out_twin[key], out[key]), key
+        for key in ("id", "departed"):
+            assert torch.equal(out_twin["agents", key], out["agents", key]), key
+        for name in ("age", "step_count", "next_id", "obstacle_active", "path_active"):
+            assert torch.equal(getattr(twin, name), getattr(reference, name)), name
+        for name in ("obstacles", "path", "trail"):
+            torch.testing.assert_close(getattr(twin, name), getattr(reference, name), msg=name)
+        departures += int(out["agents", "departed"].sum())
         for key in (
             "exploration_rate",
             "new_area",
@@ -234,6 +248,7 @@ def test_one_step_from_the_same_state_gives_the_same_outputs(config):
         ):
             torch.testing.assert_close(out_twin[key], out[key], rtol=0, atol=1e-5, msg=str(key))
         td = out
+    assert (departures > 0) == (config.lifetime < 24)
 
 
 def test_continuous_actions_may_carry_gradients():
