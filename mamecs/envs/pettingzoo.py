@@ -115,9 +115,18 @@ class ExplorationParallelEnv(ParallelEnv[str, np.ndarray, Any]):
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
-        """Starts an episode; the same ``seed`` gives the same episode. ``options`` is unused."""
+        """Starts an episode; the same ``seed`` gives the same episode. ``options`` is unused.
+
+        A ``seed`` also seeds every possible agent's action and observation space (each from
+        the seed and its index): a caller can seed only the agents present now, and those who
+        arrive later must sample reproducibly too.
+        """
         if seed is not None:
             self._env.set_seed(int(seed))
+            for k, agent in enumerate(self.possible_agents):
+                seeds = np.random.SeedSequence([int(seed), k]).generate_state(2)
+                self.action_spaces[agent].seed(int(seeds[0]))
+                self.observation_spaces[agent].seed(int(seeds[1]))
         self._env.reset()
         self._episode_over = False
         obs, mask, ids = self._read_agents()

@@ -88,6 +88,26 @@ def test_same_seed_same_episode_and_other_seed_differs() -> None:
         assert_same_steps(first, run_episode(other, seed=6, action_seed=0))
 
 
+def test_a_seeded_reset_seeds_the_spaces_of_agents_yet_to_arrive() -> None:
+    """PettingZoo's seed test seeds the spaces of the agents present at reset only; those who
+    arrive later sample from spaces the reset seeded."""
+    config = ExplorationConfig.explore16(**FAST)
+    late = config.n_agents_initial  # the first agent of the first arrival wave
+    draws = []
+    for env in (ExplorationParallelEnv(config), ExplorationParallelEnv(config)):
+        env.reset(seed=7)
+        agent = env.possible_agents[late]
+        assert agent not in env.agents
+        draws.append(
+            [env.action_space(agent).sample() for _ in range(8)]
+            + [env.observation_space(agent).sample() for _ in range(2)]
+        )
+    for a, b in zip(*draws, strict=True):
+        np.testing.assert_array_equal(a, b)
+    env.reset(seed=8)
+    assert [env.action_space(env.possible_agents[late]).sample() for _ in range(8)] != draws[0][:8]
+
+
 # ---------------------------------------------------------------------- the same simulation
 @pytest.mark.parametrize(
     "overrides",
