@@ -564,7 +564,7 @@ def advance_bodies(
     """
     n = active.shape[1]
     for e in prange(active.shape[0]):
-        force = np.zeros((n, 2), np.float32)
+        force = np.empty((n, 2), np.float32)  # _move_env zeroes it
         _move_env(
             e,
             pos,
